@@ -15,7 +15,7 @@ import math
 import re
 import tomllib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,7 @@ from agent.linkemu import LinkSpec, LinkSpecError, parse_link_spec
 
 ROLES = ("agent", "target")
 ZENOH_MODES = ("peer", "client", "router")
-SENSOR_KINDS = ("simulated", "driver", "none")
+SENSOR_KINDS = ("simulated", "driver", "krakensdr", "net", "none")
 #: ids, filter names / keys and prefix segments become Zenoh key chunks (protocol/keys.py: <= 64)
 _NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _MISSING = object()
@@ -73,7 +73,8 @@ class ZenohConfig:
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """``[sensor]``: the DoA sensor (simulated from ground truth, a driver, or none)."""
+    """``[sensor]``: the DoA sensor (simulated from ground truth, a KrakenSDR, a network
+    receiver, a driver class, or none)."""
 
     kind: str = "simulated"
     sigma_deg: float = 5.0
@@ -84,6 +85,7 @@ class SensorConfig:
     max_truth_age_s: float = 1.0
     driver: str | None = None
     driver_params: Mapping[str, Any] = field(default_factory=dict)
+    real: Any = None  # agent.doa_config.RealSensorConfig for kind krakensdr / net
 
     @property
     def sigma(self) -> float:
@@ -319,6 +321,10 @@ def _sensor(t: _Table, base_rate: float) -> SensorConfig:
         driver=t.str("driver", None),
         driver_params=dict(t.table("driver_params", {}).data),
     )
+    if kind in ("krakensdr", "net"):
+        from agent.doa_config import parse as parse_real
+
+        s = replace(s, real=parse_real(t, kind))
     if kind == "driver" and (s.driver is None or ":" not in s.driver):
         raise ConfigError(f"{t.where('driver')}: kind 'driver' needs driver = 'module:Class'")
     t.done()

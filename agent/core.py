@@ -13,7 +13,7 @@ Driving it
     core.on_own_state(t, pos, heading)           # own vehicle (local frame, compass rad)
     core.on_peer_state(t, vehicle, pos)          # other vehicles (for the range model)
     core.on_target_truth(t, pos)                 # target's published state (simulated DoA)
-    core.on_bearing(t, bearing, sigma, relative) # a real DoA reading
+    core.on_bearing(t, bearing, sigma, relative, pos, heading) # a real DoA reading
     v = core.on_consensus(t, sender, filter_key, payload)   # -> ConsensusVerdict
     core.on_link_spec(t, spec) / core.clear_links(t, links) # lossy-link emulation
     core.set_dropout(active)                     # the paper's dropout command (forced)
@@ -39,7 +39,7 @@ One step ``step(t)``
       ``starved_after_s`` (reason ``"starved"``); passed to ``set_dropout``;
    b. ``predict(own_pos)`` (motion model + spreading);
    c. ``update_bearing`` with every bearing buffered since the last step, in order
-      (positions: own position when the bearing arrived);
+      (positions: the one given with the bearing, else own position when it arrived);
    d. ``apply_consensus`` with every delivered message for this filter, in arrival
       order; an :class:`EstimatorInputError` rejects that message only (recorded in
       ``StepOutput.rejected``);
@@ -229,28 +229,40 @@ class AgentCore:
         if np.all(np.isfinite(p)):
             self._truth, self._truth_t = p, float(t)
 
-    def on_bearing(self, t: float, bearing: float, sigma: float, relative: bool = False) -> bool:
-        """Buffer a DoA reading for the next step; False if unusable (no pose, bad values).
+    def on_bearing(
+        self, t: float, bearing: float, sigma: float, relative: bool = False,
+        pos: np.ndarray | None = None, heading: float | None = None,
+    ) -> bool:
+        """Buffer a DoA reading taken at ``t`` for the next step; False if unusable (no
+        pose, bad values).
 
-        A ``relative`` bearing (rad CW from the bow) is made global with the latest
-        own heading now, at arrival.
+        ``pos`` / ``heading``: the own position and compass heading at the reading's
+        time (the shell aligns them, :mod:`agent.alignment`); by default the latest own
+        state. A ``relative`` bearing (rad CW from the bow) is made global with that
+        heading.
         """
         if self._pos is None or not (math.isfinite(bearing) and math.isfinite(sigma) and sigma > 0):
             return False
-        self._bearings.append(self._applied(t, bearing, sigma, relative))
+        p = None if pos is None else np.asarray(pos, dtype=float).reshape(2)
+        if (p is not None and not np.all(np.isfinite(p))) or (
+                heading is not None and not math.isfinite(heading)):
+            return False
+        self._bearings.append(self._applied(t, bearing, sigma, relative, pos=p, heading=heading))
         return True
 
     def _applied(
-        self, t: float, bearing: float, sigma: float, relative: bool, simulated: bool = False
+        self, t: float, bearing: float, sigma: float, relative: bool, simulated: bool = False,
+        pos: np.ndarray | None = None, heading: float | None = None,
     ) -> AppliedBearing:
-        """A reading at the current own pose; a relative one made global with the heading."""
+        """A reading at the given (default: the current) own pose; a relative one made
+        global with the heading."""
         assert self._pos is not None
+        p = self._pos.copy() if pos is None else pos
         if relative:
-            g = relative_to_global_bearing(bearing, self._heading)
-            return AppliedBearing(t, g, float(sigma), self._pos.copy(), float(bearing),
-                                  self._heading, simulated)
-        return AppliedBearing(t, float(bearing), float(sigma), self._pos.copy(),
-                              simulated=simulated)
+            h = self._heading if heading is None else float(heading)
+            g = relative_to_global_bearing(bearing, h)
+            return AppliedBearing(t, g, float(sigma), p, float(bearing), h, simulated)
+        return AppliedBearing(t, float(bearing), float(sigma), p, simulated=simulated)
 
     def on_consensus(
         self, t: float, sender: str, filter_key: str, payload: Any

@@ -17,8 +17,10 @@ topic                                  message             core call
 ``P/{other}/filter/{f}/tiles``         TileMessage         ``on_consensus(t, other, f,
                                                            (indices, probs))``
 ``P/{self|all}/cmd/link``              LinkCommand         ``on_link_spec`` / ``clear_links``
-``local/{self}/bearing``               Bearing             ``on_bearing`` (a real driver's
-                                                           reading; ``relative`` if set)
+``local/{self}/bearing``               Bearing             ``on_bearing(time, ...)`` (a real
+                                                           driver's reading at its own
+                                                           time, with the pose aligned to
+                                                           it; ``relative`` if set)
 ``local/{self}/dropout``               {"active": bool}    ``set_dropout(active)``
 ``local/{self}/step``                  {"t_ns": ns}        ``step(t)``
 =====================================  ==================  ================================
@@ -116,9 +118,12 @@ def feed_local(core: AgentCore, name: str, value: Any, t: float) -> Any:
         core.on_own_state(t, np.array([value.east, value.north]), value.heading)
         return None
     if name == LOCAL_BEARING and isinstance(value, Bearing):
+        # the reading's own time and the pose aligned to it, as the live agent applied it
+        pos = np.array([value.agent_east, value.agent_north])
         if value.relative is not None:
-            return core.on_bearing(t, value.relative, value.sigma, relative=True)
-        return core.on_bearing(t, value.bearing, value.sigma)
+            return core.on_bearing(value.time, value.relative, value.sigma, relative=True,
+                                   pos=pos, heading=value.heading)
+        return core.on_bearing(value.time, value.bearing, value.sigma, pos=pos)
     if name == LOCAL_DROPOUT:
         core.set_dropout(bool(value["active"]))
         return None

@@ -22,7 +22,6 @@ Times are Unix nanoseconds from one ``time.time_ns()`` read per event; the core 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from contextlib import ExitStack
@@ -34,6 +33,7 @@ import numpy as np
 from agent.commands import CommandRunner
 from agent.config import AgentConfig
 from agent.core import AgentCore, StepOutput
+from agent.doa_shell import RealSensor
 from agent.feed import (
     LOCAL_BEARING,
     LOCAL_DROP,
@@ -44,9 +44,8 @@ from agent.feed import (
     feed,
     local_topic,
 )
-from agent.geo import LocalFrame, relative_to_global_bearing
+from agent.geo import LocalFrame
 from agent.publish import step_messages
-from agent.sensor import DoaSensor, load_driver
 from protocol.codec import encode
 from protocol.inbox import Inbox, LivelinessEvent, Received
 from protocol.keys import Keys
@@ -156,7 +155,7 @@ class AgentNode:
         self._mesh: Any = None
         self._vehicle: Any = None
         self._runner: CommandRunner | None = None
-        self._driver: DoaSensor | None = None
+        self._sensor: RealSensor | None = None
         self._last_state: Any = None
 
     # ------------------------------------------------------------------ plumbing
@@ -294,8 +293,10 @@ class AgentNode:
         if own is not None and not own.stale:
             self._record(local_topic(self.id, LOCAL_OWN_STATE), own, t_ns)
             self.core.on_own_state(t, np.array([own.east, own.north]), own.heading)
-        if self._driver is not None:
-            self._poll_driver(t_ns)
+            if self._sensor is not None:
+                self._sensor.on_own_state(t, own.east, own.north, own.heading)
+        if self._sensor is not None:
+            self._poll_sensor(t_ns, link_ok=own is not None and not own.stale)
         self._record(local_topic(self.id, LOCAL_STEP), {"t_ns": t_ns}, t_ns)
         out = self.core.step(t)
         if not out.ready:
@@ -306,29 +307,17 @@ class AgentNode:
             self._publish(key, msg, t_ns)
         self._record_step(out, t_ns)
 
-    def _poll_driver(self, t_ns: int) -> None:
-        assert self._driver is not None and self.core is not None
-        try:
-            readings = self._driver.poll(t_ns / 1e9)
-        except Exception as e:
-            self.counters.inc("sensor.errors")
-            if self._reject_log.allow("sensor", t_ns / 1e9):
-                log.warning("DoA driver poll failed: %s", e)
-            return
-        st = self._last_state
-        for r in readings:
-            if st is None or not all(map(math.isfinite, (r.bearing, r.sigma))) or r.sigma <= 0:
-                self.counters.inc("sensor.unusable")
-                continue
-            if r.relative:
-                g = relative_to_global_bearing(r.bearing, st.heading)
-                b = Bearing(self.id, t_ns / 1e9, g, r.sigma, st.east, st.north, r.bearing,
-                            st.heading)
-            else:
-                b = Bearing(self.id, t_ns / 1e9, r.bearing, r.sigma, st.east, st.north)
+    def _poll_sensor(self, t_ns: int, link_ok: bool) -> None:
+        """A real sensor's readings, aligned to their own time, recorded and fed."""
+        assert self._sensor is not None and self.core is not None
+        for a in self._sensor.poll(t_ns / 1e9, link_ok):
+            b = Bearing(self.id, a.t, a.bearing, a.sigma, float(a.pos[0]), float(a.pos[1]),
+                        a.relative, a.heading)
             self._record(local_topic(self.id, LOCAL_BEARING), b, t_ns)
-            self.core.on_bearing(t_ns / 1e9, r.bearing, r.sigma, relative=r.relative)
-            self.counters.inc("sensor.readings")
+            if a.relative is not None:
+                self.core.on_bearing(a.t, a.relative, a.sigma, True, a.pos, a.heading)
+            else:
+                self.core.on_bearing(a.t, a.bearing, a.sigma, pos=a.pos)
 
     def _record_step(self, out: StepOutput, t_ns: int) -> None:
         for r in out.rejected:
@@ -361,7 +350,12 @@ class AgentNode:
         st = self._vehicle.state()
         age = None if st is None else max(0.0, time.monotonic() - st.position_time)
         filters = {} if self.core is None else self.core.filter_health(t_ns / 1e9)
-        msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters)
+        sensor = {}
+        if self._sensor is not None:
+            c.update(self._sensor.counters())
+            sensor = self._sensor.status(t_ns / 1e9)
+        msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters,
+                     sensor=sensor)
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
@@ -389,10 +383,9 @@ class AgentNode:
         stack.callback(self._vehicle.close)
         self._runner = CommandRunner(self._vehicle, self.frame)
         stack.callback(self._runner.close)
-        if cfg.is_agent and cfg.sensor.kind == "driver":
-            assert cfg.sensor.driver is not None
-            self._driver = load_driver(cfg.sensor.driver, dict(cfg.sensor.driver_params))
-            stack.callback(self._driver.close)
+        if cfg.is_agent and cfg.sensor.kind in ("driver", "krakensdr", "net"):
+            self._sensor = RealSensor(cfg.sensor)
+            stack.callback(self._sensor.close)
         self._subscribe()
         self._mesh.declare_token(self.keys.liveliness(self.id, self.role))
 

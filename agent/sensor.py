@@ -15,7 +15,13 @@ Real sensor: implement :class:`DoaSensor` (``poll`` returns the readings that ar
 since the last call, never blocks; ``close`` releases the device) and name it in the
 config as ``[sensor] kind = "driver"``, ``driver = "package.module:Class"``; the class
 is constructed with ``**driver_params``. Readings are normally relative to the hull
-(``relative=True``): the agent converts them with its latest heading.
+(``relative=True``): the agent converts them with its heading interpolated at the
+reading's time ``t`` (Unix seconds, :mod:`agent.alignment`). A driver may also offer
+``counters() -> dict[str, int]`` and ``status() -> dict`` (shown in Health).
+
+Built-in real drivers (:mod:`agent.doa_drivers`): ``kind = "krakensdr"`` polls a
+KrakenSDR DoA server over HTTP (:mod:`agent.krakensdr` parses it), ``kind = "net"``
+reads JSON lines over UDP or TCP (:mod:`agent.netdoa`).
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ class DoaReading:
     bearing: float  # rad: relative (CW from bow) if ``relative`` else global (CCW from east)
     sigma: float  # standard deviation, rad
     relative: bool = True
+    confidence: float | None = None  # the receiver's own quality figure, if it gives one
 
 
 @runtime_checkable

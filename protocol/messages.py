@@ -348,6 +348,7 @@ class Health(Message):
     step_overruns: int = 0
     mavlink_age: float | None = None  # s since the last autopilot message; None = no link
     filters: dict = field(default_factory=dict)  # filter name -> plain dict of its state
+    sensor: dict = field(default_factory=dict)  # real DoA sensor: kind, link, latency
 
     def __post_init__(self) -> None:
         self._set("process", c.ident("process", self.process))
@@ -362,6 +363,7 @@ class Health(Message):
             if not isinstance(v, dict):
                 raise MessageError(f"filters.{k}: expected a map")
         self._set("filters", f)
+        self._set("sensor", c.plain_dict("sensor", self.sensor))
 
 
 #: wire type name -> class

@@ -1,0 +1,78 @@
+"""The agent shell's real DoA sensor: a driver plus its time-aligning intake.
+
+:class:`RealSensor` is what :class:`agent.node.AgentNode` holds for ``[sensor] kind =
+"krakensdr"``, ``"net"`` or ``"driver"``: it builds the driver, keeps the own-pose
+history, and each step returns the readings usable now, aligned to their own time
+(:mod:`agent.doa_intake`). A driver that raises is counted (``errors``), never fatal.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+from agent.alignment import Aligned, AlignRules
+from agent.config import SensorConfig
+from agent.doa_intake import BearingIntake
+from agent.sensor import DoaSensor, load_driver
+
+log = logging.getLogger("pfleet.sensor")
+
+
+class RealSensor:
+    """One real DoA receiver of an agent (built from ``[sensor]``)."""
+
+    def __init__(self, cfg: SensorConfig, driver: DoaSensor | None = None) -> None:
+        self.kind = cfg.kind
+        if driver is not None:
+            self.driver = driver
+        elif cfg.real is not None:
+            from agent.doa_config import make_driver
+
+            self.driver = make_driver(cfg.real, cfg.sigma_deg)
+        else:
+            assert cfg.driver is not None
+            self.driver = load_driver(cfg.driver, dict(cfg.driver_params))
+        rules = cfg.real.align_rules if cfg.real is not None else AlignRules()
+        self.intake = BearingIntake(rules)
+        self.errors = 0
+
+    def on_own_state(self, t: float, east: float, north: float, heading: float) -> None:
+        """A fresh own pose at ``t`` (the shell's clock, as the readings' times)."""
+        self.intake.on_own_state(t, east, north, heading)
+
+    def poll(self, now: float, link_ok: bool) -> list[Aligned]:
+        """The readings received since the last call that can be used, aligned."""
+        try:
+            readings = self.driver.poll(now)
+        except Exception as e:
+            self.errors += 1
+            if self.errors == 1 or math.log2(self.errors).is_integer():
+                log.warning("DoA driver poll failed (%d times): %s", self.errors, e)
+            return []
+        return self.intake.take(list(readings), now, link_ok)
+
+    def counters(self) -> dict[str, int]:
+        """``sensor.*`` counters for Health: the driver's and the alignment's."""
+        out = {f"sensor.{k}": int(v) for k, v in self.intake.counts.items()}
+        if self.errors:
+            out["sensor.errors"] = self.errors
+        drv = getattr(self.driver, "counters", None)
+        if callable(drv):
+            for k, v in drv().items():
+                if isinstance(v, int) and v >= 0:
+                    out[f"sensor.{self.kind}.{k}"] = v
+        return out
+
+    def status(self, now: float) -> dict[str, Any]:
+        """``Health.sensor``: kind, link state, latency."""
+        out: dict[str, Any] = {"kind": self.kind}
+        st = getattr(self.driver, "status", None)
+        if callable(st):
+            out.update(st())
+        out.update(self.intake.status(now))
+        return out
+
+    def close(self) -> None:
+        self.driver.close()

@@ -178,3 +178,32 @@ def test_net_tcp_driver_counts_refused_connections():
         assert d.poll(time.time()) == [] and not d.status()["connected"]
     finally:
         d.close()
+
+
+@pytest.mark.parametrize("mode", ["udp", "tcp"])
+def test_the_documented_example_sender_feeds_the_net_driver(mode: str):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "agent" / "examples" / "net_doa_sender.py"
+    if mode == "udp":
+        d = NetDoaDriver("udp", "127.0.0.1:0")
+        args = ["--udp", f"127.0.0.1:{d.port}"]
+    else:
+        s = socket.create_server(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        s.close()
+        args = ["--tcp-serve", f"127.0.0.1:{port}"]
+    p = subprocess.Popen([sys.executable, str(script), *args], stdout=subprocess.DEVNULL)
+    try:
+        if mode == "tcp":
+            d = NetDoaDriver("tcp", f"127.0.0.1:{port}")  # retries until the sender listens
+        got = collect(d, lambda g: len(g) >= 3, timeout=10.0)
+        assert all(r.relative and r.sigma == pytest.approx(math.radians(4.0)) for r in got)
+        assert abs(got[-1].t - time.time()) < 2.0
+        assert not any(k in d.counters() for k in ("malformed", "absurd"))
+    finally:
+        p.kill()
+        p.wait()
+        d.close()

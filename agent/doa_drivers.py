@@ -156,7 +156,9 @@ class KrakenSdrDriver(_Base):
         u = urllib.parse.urlsplit(url)
         if u.scheme not in ("http", "https") or not u.hostname:
             raise ValueError(f"url must be http://HOST[:PORT]/PATH, got {url!r}")
-        super().__init__(url, clock)
+        # what Health shows: never a password of the URL
+        shown = u._replace(netloc=u.netloc.rpartition("@")[2]).geturl()
+        super().__init__(shown, clock)
         self.url = url
         self.period = 1.0 / poll_hz
         self.timeout_s = timeout_s

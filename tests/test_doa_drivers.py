@@ -207,3 +207,14 @@ def test_the_documented_example_sender_feeds_the_net_driver(mode: str):
         p.kill()
         p.wait()
         d.close()
+
+
+def test_krakensdr_driver_never_shows_url_credentials_and_refuses_other_schemes():
+    d = KrakenSdrDriver("http://user:secret@127.0.0.1:1/DOA_value.html", poll_hz=1.0,
+                        timeout_s=0.2)
+    try:
+        assert d.status()["where"] == "http://127.0.0.1:1/DOA_value.html"
+    finally:
+        d.close()
+    with pytest.raises(ValueError):
+        KrakenSdrDriver("file:///etc/passwd")

@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.geo import wrap_angle
+from agent.sensor import ReadingError
 
 #: Fields before the spectrum (the spectrum itself may be empty).
 N_FIXED = 17
@@ -62,12 +63,8 @@ DEFAULT_CONFIDENCE_SIGMA: tuple[tuple[float, float], ...] = (
 ARRAYS = ("ULA", "UCA", "VULA", "Custom")
 
 
-class KrakenParseError(ValueError):
-    """One line that is not a KrakenSDR DoA line; ``reason`` is a counter name."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
+class KrakenParseError(ReadingError):
+    """One line that is not a KrakenSDR DoA line."""
 
 
 @dataclass(frozen=True)

@@ -32,18 +32,15 @@ from typing import Any
 
 from agent.geo import wrap_angle
 from agent.krakensdr import DEFAULT_CONFIDENCE_SIGMA, relative_bearing, sigma_for_confidence
+from agent.sensor import ReadingError
 
 #: Longest line accepted, bytes.
 MAX_LINE = 4096
 FRAMES = ("hull", "true")
 
 
-class NetParseError(ValueError):
-    """A line that is not a valid reading; ``reason`` is a counter name."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
+class NetParseError(ReadingError):
+    """A line that is not a valid net reading."""
 
 
 @dataclass(frozen=True)

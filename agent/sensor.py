@@ -40,6 +40,14 @@ from agent.geo import global_to_relative_bearing, wrap_angle
 _SLACK = 1e-6
 
 
+class ReadingError(ValueError):
+    """A receiver's output that is not a usable reading; ``reason`` is a counter name."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
 @dataclass(frozen=True)
 class DoaReading:
     """One DoA measurement."""

@@ -19,6 +19,12 @@ and, when it did not pass, what to do:
                one-way latency); the median per peer must stay within
                ``--max-clock-offset`` s, else WARN (fix: chrony/NTP, with the base station
                as the fleet's time server).
+``sensor``     a real DoA receiver (``[sensor] kind = "krakensdr"``, ``"net"``,
+               ``"driver"``) gives at least one usable reading within ``--sensor-listen``
+               s, not older than the config's ``max_age_s`` (the clocks agree); SKIP
+               for a simulated sensor. Unreachable / unreadable receivers FAIL, a
+               reachable one with no usable reading (transmitter off, frequency,
+               confidence) WARNs.
 ``disk``       the run directory (``--run-dir``, default the config's ``run_dir``) or its
                nearest existing parent is writable and has ``--min-free-mb`` free.
 
@@ -48,7 +54,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-CHECKS = ("config", "heartbeat", "gps", "peers", "clock", "disk")
+CHECKS = ("config", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
 PASS, WARN, FAIL, SKIP = "pass", "warn", "fail", "skip"
 #: Rough recording volume of one agent with the default three filters, MB per hour
 #: (states, gossip received, tiles, own publications, step records).
@@ -167,6 +173,49 @@ def check_clock(offsets: Mapping[str, Sequence[float]], max_offset_s: float = 0.
         return Check("clock", WARN, f"{worst} is off by {medians[worst]:+.3f} s (> "
                      f"{max_offset_s:g} s): {text}", fix, data)
     return Check("clock", PASS, f"within {max_offset_s:g} s: {text}", data=data)
+
+
+#: Driver counters meaning "could not talk to the receiver" / "it answered".
+_SENSOR_DOWN = ("unreachable", "timeouts", "http_errors", "connect_errors", "oversize")
+_SENSOR_UNREADABLE = ("malformed", "absurd")
+
+
+def check_sensor(kind: str, where: str, ages: Sequence[float], counters: Mapping[str, int],
+                 listen_s: float, max_age_s: float, error: str | None = None) -> Check:
+    """Verdict on a real DoA receiver from what its driver saw for ``listen_s`` seconds:
+    ``ages`` (now - reading time) of the usable readings and the driver's counters."""
+    if kind in ("simulated", "none"):
+        return Check("sensor", SKIP, f"kind {kind}: no receiver")
+    data = {"kind": kind, "where": where, "readings": len(ages),
+            "counters": dict(counters)}
+    if error is not None:
+        return Check("sensor", FAIL, f"cannot open the {kind} driver: {error}",
+                     "stop the vehicle's pfleet service first (it holds the port); check "
+                     "[sensor] (docs/agent.md)", data)
+    if ages:
+        med = statistics.median(ages)
+        data["median_age_s"] = round(med, 3)
+        what = f"{len(ages)} readings in {listen_s:g} s from {where}, median age {med:.3f} s"
+        if abs(med) > max_age_s:
+            return Check("sensor", WARN, f"{what} (> max_age_s {max_age_s:g}): they would be "
+                         "dropped", "synchronise the receiver's clock (chrony, deploy/README.md "
+                         "'Clocks') or set time_source = \"arrival\"", data)
+        return Check("sensor", PASS, what, data=data)
+    down = {k: counters[k] for k in _SENSOR_DOWN if counters.get(k)}
+    bad = {k: counters[k] for k in _SENSOR_UNREADABLE if counters.get(k)}
+    seen = ", ".join(f"{k} {v}" for k, v in sorted(counters.items()) if v) or "nothing"
+    if bad:
+        return Check("sensor", FAIL, f"{where}: output not readable ({seen})",
+                     "KrakenSDR: select the 'Kraken App' data format; net: one JSON object "
+                     "per line (docs/agent.md)", data)
+    if down and not counters.get("accepted") and not counters.get("unchanged") and \
+            not counters.get("empty"):
+        return Check("sensor", FAIL, f"cannot reach {where} ({seen})",
+                     "is the receiver's software running, and the url / address right? "
+                     "(deploy/README.md 'DoA receiver')", data)
+    return Check("sensor", WARN, f"no usable reading from {where} in {listen_s:g} s ({seen})",
+                 "is the transmitter on? check frequency_hz, min_confidence and the "
+                 "receiver's squelch; net: is the sender pointed at this address?", data)
 
 
 def check_disk(run_dir: str, probed: str, free_bytes: int | None, writable: bool,
@@ -360,6 +409,38 @@ def _gather_mesh(cfg: Any, a: argparse.Namespace) -> tuple[dict[str, str], set[s
     return endpoints, members, offsets
 
 
+def _gather_sensor(cfg: Any, listen_s: float) -> Check:
+    """Open the vehicle's real DoA driver for ``listen_s`` s and judge what it read."""
+    s = cfg.sensor
+    if s.kind in ("simulated", "none") or not cfg.is_agent:
+        return check_sensor(s.kind if cfg.is_agent else "none", "", [], {}, listen_s, 0.0)
+    max_age = s.real.max_age_s if s.real is not None else 2.0
+    where = (s.real.url or s.real.address or "") if s.real is not None else str(s.driver)
+    try:
+        if s.real is not None:
+            from agent.doa_config import make_driver
+
+            driver = make_driver(s.real, s.sigma_deg)
+        else:
+            from agent.sensor import load_driver
+
+            driver = load_driver(str(s.driver), dict(s.driver_params))
+    except Exception as e:  # bind refused, bad URL, import error: all reported
+        return check_sensor(s.kind, where, [], {}, listen_s, max_age, f"{e}")
+    ages: list[float] = []
+    try:
+        end = time.monotonic() + listen_s
+        while time.monotonic() < end:
+            time.sleep(0.05)
+            now = time.time()
+            ages += [now - r.t for r in driver.poll(now)]
+        counters = driver.counters() if callable(getattr(driver, "counters", None)) else {}
+    finally:
+        driver.close()
+    where = getattr(driver, "where", where)
+    return check_sensor(s.kind, where, ages, counters, listen_s, max_age)
+
+
 def _disk(run_dir: Path, min_free_mb: float) -> Check:
     probed = nearest_existing(run_dir)
     try:
@@ -402,6 +483,8 @@ def gather(a: argparse.Namespace) -> list[Check]:
         checks = [c if c.name not in skip else Check(c.name, SKIP, "--skip") for c in checks]
     else:
         checks += [Check("peers", SKIP, "--skip"), Check("clock", SKIP, "--skip")]
+    checks.append(Check("sensor", SKIP, "--skip") if "sensor" in skip
+                  else _gather_sensor(cfg, a.sensor_listen))
     run_dir = Path(a.run_dir) if a.run_dir else Path(cfg.run_dir)
     checks.append(Check("disk", SKIP, "--skip") if "disk" in skip
                   else _disk(run_dir, a.min_free_mb))
@@ -413,7 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="pfleet preflight",
         description="Pre-launch checks of one vehicle: config valid, autopilot heartbeat, "
-        "GPS fix, Zenoh peers reachable, clock offset to the peers, disk space for "
+        "GPS fix, Zenoh peers reachable, clock offset to the peers, DoA receiver readings, "
+        "disk space for "
         "recording. One PASS/WARN/FAIL line each; exit code 0 only if all pass. Stop the "
         "vehicle's pfleet service first (it holds the autopilot port).",
     )
@@ -439,6 +523,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fleet members that must be seen (e.g. a2,t,base)")
     g.add_argument("--max-clock-offset", type=float, default=0.25, metavar="S",
                    help="warn above this clock offset to a peer (default 0.25)")
+    g = ap.add_argument_group("sensor")
+    g.add_argument("--sensor-listen", type=float, default=3.0, metavar="S",
+                   help="read the DoA receiver this long (default 3)")
     g = ap.add_argument_group("disk")
     g.add_argument("--run-dir", default=None, metavar="DIR",
                    help="where runs are recorded (default: the config's run_dir; the "
@@ -452,7 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point (``pfleet preflight``)."""
     a = build_parser().parse_args(argv)
     for name in ("heartbeat_timeout", "gps_timeout", "peer_timeout", "listen",
-                 "max_clock_offset"):
+                 "max_clock_offset", "sensor_listen"):
         v = getattr(a, name)
         if not (math.isfinite(v) and v > 0):
             build_parser().error(f"--{name.replace('_', '-')} must be > 0")

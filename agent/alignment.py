@@ -15,8 +15,8 @@ time (:func:`align`):
 A reading is refused (and the reason counted by the caller) when the autopilot link is
 stale (``stale_link``: the lost-link rules say no bearings without a fresh pose), when
 it is older than ``max_age_s`` at arrival (``too_old``), from the future beyond
-``max_future_s`` (``future``: clocks not in sync), or outside the history
-(``no_state``).
+``max_future_s`` (``future``: clocks not in sync), or outside the history or inside a
+hole of it longer than ``max_gap_s`` (``no_state``: e.g. while the link was stale).
 """
 
 from __future__ import annotations
@@ -69,12 +69,14 @@ class StateHistory:
             return None
         return float(self._buf[0, 0]), float(self._buf[self._n - 1, 0])
 
-    def at(self, t: np.ndarray | float, max_extrapolation_s: float = 0.5
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def at(self, t: np.ndarray | float, max_extrapolation_s: float = 0.5,
+           max_gap_s: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pose at times ``t`` (vectorised): ``(pos (n, 2), heading (n,), ok (n,))``.
 
         ``heading`` is compass in [0, 2 pi). ``ok`` is False outside
-        ``[oldest, newest + max_extrapolation_s]`` (then pos/heading are NaN).
+        ``[oldest, newest + max_extrapolation_s]`` and between two samples more than
+        ``max_gap_s`` apart (a stale spell: no pose is known there); then pos/heading
+        are NaN.
         """
         tq = np.atleast_1d(np.asarray(t, dtype=float))
         n = self._n
@@ -90,6 +92,9 @@ class StateHistory:
             pos[ok] = b[0, 1:3]
             hdg[ok] = b[0, 3] % (2 * np.pi)
             return pos, hdg, ok
+        j = np.clip(np.searchsorted(ts, tq, side="left"), 1, n - 1)
+        on_sample = (tq == ts[j]) | (tq == ts[j - 1])
+        ok &= (tq > ts[-1]) | on_sample | (ts[j] - ts[j - 1] <= max_gap_s)
         inside = ok & (tq <= ts[-1])
         after = ok & ~inside
         for j, col in ((0, 1), (1, 2)):
@@ -97,7 +102,8 @@ class StateHistory:
         hdg[inside] = np.interp(tq[inside], ts, un)
         if after.any():
             dt = ts[-1] - ts[-2]
-            frac = (tq[after] - ts[-1]) / dt
+            # after a hole the last two poses say nothing of the motion: hold the last
+            frac = (tq[after] - ts[-1]) / dt if dt <= max_gap_s else np.zeros(int(after.sum()))
             pos[after] = b[-1, 1:3] + frac[:, None] * (b[-1, 1:3] - b[-2, 1:3])
             hdg[after] = un[-1] + frac * (un[-1] - un[-2])
         hdg[ok] = np.mod(hdg[ok], 2 * np.pi)
@@ -111,6 +117,7 @@ class AlignRules:
     max_age_s: float = 2.0
     max_future_s: float = 0.5
     max_extrapolation_s: float = 0.5
+    max_gap_s: float = 1.0  # no interpolation across a longer hole in the pose history
 
 
 @dataclass(frozen=True)
@@ -139,7 +146,7 @@ def align(
     reasons: list[str | None] = [None] * t.size
     if t.size == 0:
         return [], reasons
-    pos, hdg, ok = history.at(t, rules.max_extrapolation_s)
+    pos, hdg, ok = history.at(t, rules.max_extrapolation_s, rules.max_gap_s)
     finite = np.isfinite(t) & np.isfinite(bearing) & np.isfinite(sigma) & (sigma > 0)
     age = now - t
     out: list[Aligned] = []

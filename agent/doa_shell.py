@@ -23,7 +23,8 @@ log = logging.getLogger("pfleet.sensor")
 class RealSensor:
     """One real DoA receiver of an agent (built from ``[sensor]``)."""
 
-    def __init__(self, cfg: SensorConfig, driver: DoaSensor | None = None) -> None:
+    def __init__(self, cfg: SensorConfig, driver: DoaSensor | None = None,
+                 step_rate_hz: float = 10.0) -> None:
         self.kind = cfg.kind
         if driver is not None:
             self.driver = driver
@@ -35,7 +36,9 @@ class RealSensor:
             assert cfg.driver is not None
             self.driver = load_driver(cfg.driver, dict(cfg.driver_params))
         rules = cfg.real.align_rules if cfg.real is not None else AlignRules()
-        self.intake = BearingIntake(rules)
+        # one own pose per step: keep 1.5 x max_age_s of them (at least 128)
+        capacity = max(128, math.ceil(1.5 * rules.max_age_s * step_rate_hz))
+        self.intake = BearingIntake(rules, capacity=min(capacity, 10_000))
         self.errors = 0
 
     def on_own_state(self, t: float, east: float, north: float, heading: float) -> None:

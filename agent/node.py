@@ -384,7 +384,7 @@ class AgentNode:
         self._runner = CommandRunner(self._vehicle, self.frame)
         stack.callback(self._runner.close)
         if cfg.is_agent and cfg.sensor.kind in ("driver", "krakensdr", "net"):
-            self._sensor = RealSensor(cfg.sensor)
+            self._sensor = RealSensor(cfg.sensor, step_rate_hz=cfg.step_rate_hz)
             stack.callback(self._sensor.close)
         self._subscribe()
         self._mesh.declare_token(self.keys.liveliness(self.id, self.role))

@@ -50,6 +50,18 @@ def test_history_interpolates_heading_through_north_and_position_linearly():
     assert np.isnan(pos[3]).all() and np.isnan(hdg[4])
 
 
+def test_no_interpolation_across_a_hole_in_the_history():
+    h = StateHistory()
+    for t in (0.0, 0.1, 0.2, 5.0, 5.1):  # the link was stale from 0.2 s to 5 s
+        h.push(t, t, 0.0, 0.0)
+    pos, _hdg, ok = h.at(np.array([0.15, 0.2, 2.0, 4.99, 5.0, 5.05, 5.3]), max_gap_s=1.0)
+    assert ok.tolist() == [True, True, False, False, True, True, True]
+    assert pos[5, 0] == pytest.approx(5.05) and pos[6, 0] == pytest.approx(5.3)
+    h.push(10.0, 10.0, 0.0, 0.0)  # another hole, then a reading just after it: held
+    pos, _hdg, ok = h.at(np.array([10.2]), max_gap_s=1.0)
+    assert ok[0] and pos[0, 0] == 10.0
+
+
 def test_history_ignores_bad_and_out_of_order_samples_and_is_bounded():
     h = StateHistory(capacity=4)
     assert not h.push(0.0, math.nan, 0.0, 0.0)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import socket
 import threading
 import time
@@ -32,6 +33,9 @@ from agent.netdoa import MAX_LINE, NetParseError, NetRules, parse_line
 from agent.sensor import DoaReading
 
 log = logging.getLogger("pfleet.sensor")
+
+#: A refused line / reading is logged at most once per reason per this many seconds.
+BAD_LOG_S = 10.0
 
 #: Readings queued between two polls at most (the oldest go first, counted ``overflow``).
 MAX_QUEUE = 1000
@@ -54,6 +58,7 @@ class _Base:
         self._up: bool | None = None
         self._last_error = ""
         self._last_reading: float | None = None
+        self._bad_logged: dict[str, float] = {}
         self._thread = threading.Thread(target=self._run_guarded, name=f"doa-{self.name}",
                                         daemon=True)
 
@@ -72,6 +77,14 @@ class _Base:
     def _count(self, key: str, n: int = 1) -> None:
         with self._lock:
             self._counts[key] += n
+
+    def _bad(self, reason: str, detail: str) -> None:
+        """Log a refused input, at most once per reason per ``BAD_LOG_S`` (counted anyway)."""
+        now = time.monotonic()
+        if now - self._bad_logged.get(reason, -math.inf) >= BAD_LOG_S:
+            self._bad_logged[reason] = now
+            log.warning("%s at %s: refused (%s): %.200s (counted as %s; logged at most every "
+                        "%g s)", self.name, self.where, reason, detail, reason, BAD_LOG_S)
 
     def _fail(self, counter: str, why: str) -> None:
         """A failed exchange: the link is down (state first, then the counter)."""
@@ -167,6 +180,10 @@ class KrakenSdrDriver(_Base):
         self._opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
         self.start()
 
+    def status(self) -> dict[str, Any]:
+        """The base status plus the receiver's own frame latency (ms, latest line)."""
+        return {**super().status(), "receiver_latency_ms": self._parser.latency_ms}
+
     def _fetch(self) -> str:
         deadline = time.monotonic() + self.timeout_s
         with self._opener.open(self.url, timeout=self.timeout_s) as r:
@@ -206,6 +223,9 @@ class KrakenSdrDriver(_Base):
                 parsed, counts = self._parser.parse(text, self._clock())
                 with self._lock:
                     self._counts.update(counts)
+                for reason, detail in self._parser.errors.items():
+                    self._bad(reason, detail)
+                self._parser.errors.clear()
                 self._put([DoaReading(p.t, p.relative, p.sigma, True, p.confidence)
                            for p in parsed])
             next_t += self.period
@@ -270,6 +290,7 @@ class NetDoaDriver(_Base):
                 r = parse_line(line, self.rules)
             except NetParseError as e:
                 self._count(e.reason)
+                self._bad(e.reason, f"{e} in {line[:80]!r}")
                 continue
             out.append(DoaReading(r.t, r.bearing, r.sigma, r.relative, r.confidence))
         self._put(out)
@@ -296,6 +317,7 @@ class NetDoaDriver(_Base):
             big = [p for p in parts if len(p) > MAX_LINE]
             if big:
                 self._count("oversize", len(big))
+                self._bad("oversize", f"a line of {len(big[0])} bytes > {MAX_LINE}")
             self._lines([p for p in parts if len(p) <= MAX_LINE])
 
     def _run_tcp(self) -> None:

@@ -18,6 +18,8 @@ from agent.doa_intake import BearingIntake
 from agent.sensor import DoaSensor, load_driver
 
 log = logging.getLogger("pfleet.sensor")
+#: A refusal reason of the time alignment is logged at most once per this many seconds.
+_REFUSAL_LOG_S = 10.0
 
 
 class RealSensor:
@@ -40,6 +42,7 @@ class RealSensor:
         capacity = max(128, math.ceil(1.5 * rules.max_age_s * step_rate_hz))
         self.intake = BearingIntake(rules, capacity=min(capacity, 10_000))
         self.errors = 0
+        self._logged: dict[str, float] = {}
 
     def on_own_state(self, t: float, east: float, north: float, heading: float) -> None:
         """A fresh own pose at ``t`` (the shell's clock, as the readings' times)."""
@@ -54,7 +57,17 @@ class RealSensor:
             if self.errors == 1 or math.log2(self.errors).is_integer():
                 log.warning("DoA driver poll failed (%d times): %s", self.errors, e)
             return []
-        return self.intake.take(list(readings), now, link_ok)
+        before = dict(self.intake.counts)
+        used = self.intake.take(list(readings), now, link_ok)
+        for reason, n in self.intake.counts.items():
+            if reason != "used" and n > before.get(reason, 0):
+                last = self._logged.get(reason)
+                if last is None or now - last >= _REFUSAL_LOG_S:
+                    self._logged[reason] = now
+                    log.warning("DoA readings refused (%s): %d so far (counted as sensor.%s; "
+                                "logged at most every %g s)", reason, n, reason,
+                                _REFUSAL_LOG_S)
+        return used
 
     def counters(self) -> dict[str, int]:
         """``sensor.*`` counters for Health: the driver's and the alignment's."""

@@ -190,6 +190,10 @@ class Parser:
 
     rules: KrakenFilter = field(default_factory=KrakenFilter)
     last_t: dict[int, float] = field(default_factory=dict)
+    #: the latest refusal's detail per reason (for the driver's rate-limited log)
+    errors: dict[str, str] = field(default_factory=dict)
+    #: the latency field of the latest accepted line, ms
+    latency_ms: float | None = None
 
     def parse(self, text: str, arrival: float) -> tuple[list[Parsed], Counter]:
         """Accepted readings of one document and a count of every outcome.
@@ -211,10 +215,12 @@ class Parser:
                 k = parse_line(line)
             except KrakenParseError as e:
                 counts[e.reason] += 1
+                self.errors[e.reason] = f"{e} in {line[:80]!r}"
                 continue
             if r.frequency_hz is not None and \
                     abs(k.frequency_hz - r.frequency_hz) > r.frequency_tolerance_hz:
                 counts["wrong_frequency"] += 1
+                self.errors["wrong_frequency"] = f"{k.frequency_hz:.0f} Hz"
                 continue
             key = int(round(k.frequency_hz))
             if k.t <= self.last_t.get(key, -math.inf):
@@ -229,6 +235,7 @@ class Parser:
             out.append(Parsed(t, relative_bearing(k.doa_deg, r.array_offset_deg), float(sigma),
                               k.confidence, k.frequency_hz, k.latency_ms))
             counts["accepted"] += 1
+            self.latency_ms = k.latency_ms
         return out, counts
 
 

@@ -74,7 +74,7 @@ def collect(driver, until: Callable[[list[DoaReading]], bool], timeout: float = 
     return got
 
 
-def test_krakensdr_driver_reads_refuses_survives_stalls_and_outages():
+def test_krakensdr_driver_reads_refuses_survives_stalls_and_outages(caplog):
     srv = Kraken()
     url = f"http://127.0.0.1:{srv.port}/DOA_value.html"
     d = KrakenSdrDriver(url, poll_hz=20.0, timeout_s=0.3,
@@ -92,10 +92,13 @@ def test_krakensdr_driver_reads_refuses_survives_stalls_and_outages():
         assert d.poll(time.time()) == []
         c = d.counters()
         assert c["accepted"] == 1 and c["wrong_frequency"] >= 1 and d.status()["connected"]
+        assert d.status()["receiver_latency_ms"] == 26  # the line's own latency field
 
         srv.body = b"<html>not a doa line</html>\n" + format_line(t0 + 1, 5.0, 1.0, FREQ).encode()
         wait_for(lambda: d.counters().get("low_confidence", 0) >= 1)
         wait_for(lambda: d.counters().get("malformed", 0) >= 1)
+        wait_for(lambda: "refused (malformed)" in caplog.text)  # logged (rate-limited)
+        assert caplog.text.count("refused (malformed)") == 1
 
         srv.status = 500
         wait_for(lambda: d.counters().get("http_errors", 0) >= 1)

@@ -205,7 +205,12 @@ def main(argv: list[str] | None = None) -> int:
     spec: dict[str, Any] = {"mode": "peer", "listen": a.listen, "connect": a.connect,
                             "multicast_scouting": not a.no_multicast_scouting}
     keys = Keys(a.prefix)
-    srv = sim.serve_http(*http_addr) if http_addr else None
+    try:
+        srv = sim.serve_http(*http_addr) if http_addr else None
+    except OSError as e:
+        print(f"pfleet doa-sim: cannot serve HTTP on {a.http}: {e.strerror or e}",
+              file=sys.stderr)
+        return 1
     inbox = Inbox(maxlen=10_000)
     try:
         with Mesh(spec, keys) as mesh:

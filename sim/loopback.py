@@ -247,11 +247,14 @@ def supervise(fleet: Fleet, duration: float, stop: threading.Event) -> tuple[str
     """Start in order, then wait for the end, a stop request or a child exiting."""
     order = ["vehicle-sim", "agent", "target", "doa-sim", "base"]
     for kind in order:
-        for p in (x for x in fleet.procs if x.kind == kind):
+        procs = [x for x in fleet.procs if x.kind == kind]
+        if not procs:
+            continue
+        for p in procs:
             start(p)
         if kind in ("vehicle-sim", "target"):
             stop.wait(STARTUP_S if kind == "vehicle-sim" else 0.5)
-        (fleet.run_dir / "fleet.json").write_text(json.dumps(_fleet_json(fleet), indent=2))
+        _write_json(fleet.run_dir / "fleet.json", _fleet_json(fleet))
         if stop.is_set():
             return "interrupted", []
     t_end = time.time() + duration
@@ -263,6 +266,14 @@ def supervise(fleet: Fleet, duration: float, stop: threading.Event) -> tuple[str
             return "done", []
         stop.wait(0.2)
     return "interrupted", []
+
+
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    """Replace ``path`` atomically: a reader (``pfleet dropout``, a test) never sees it
+    half written."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2))
+    os.replace(tmp, path)
 
 
 def _fleet_json(fleet: Fleet) -> dict[str, Any]:
@@ -364,7 +375,7 @@ def run(args: argparse.Namespace) -> int:
     info = _fleet_json(fleet)
     info["outcome"] = outcome
     info["exits"] = {p.name: p.popen.returncode for p in fleet.procs if p.popen}
-    (run_dir / "fleet.json").write_text(json.dumps(info, indent=2))
+    _write_json(run_dir / "fleet.json", info)
     summary = summarize(run_dir, [v.id for v in m.agents], m.target.id,
                         [f.name for f in m.agent.filters], m.prefix)
     summary.update({"mission": m.name, "agents_k": k, "duration_s": args.duration,

@@ -12,7 +12,8 @@ real driver code (HTTP polling / sockets, parsing, time alignment):
   ``listen`` address (``--net a1=127.0.0.1:PORT``).
 
 One reading per published agent state (stamped with the state's time: the pose it
-was computed from), none while the target's state is older than 1 s. The noise is
+was computed from; also while that agent's autopilot link is stale, as a real receiver
+goes on measuring), none while the target's state is older than 1 s or stale. The noise is
 seeded per agent (``--seed``). Zenoh: the same flags as ``pfleet base``.
 """
 
@@ -218,7 +219,9 @@ def main(argv: list[str] | None = None) -> int:
             while not stop.is_set():
                 for item in inbox.drain(1000):
                     m = getattr(item, "message", None)
-                    if isinstance(m, VehicleState) and not m.stale:
+                    # a receiver keeps measuring while its boat's autopilot link is
+                    # stale (the agent must refuse those readings); the truth must be fresh
+                    if isinstance(m, VehicleState) and not (m.stale and m.vehicle == a.target):
                         sim.on_state(m.vehicle, m.time, m.east, m.north, m.heading)
                 inbox.wait(0.1)
     finally:

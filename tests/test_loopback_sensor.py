@@ -5,8 +5,11 @@ bound of the simulated-sensor loopback (tests/test_loopback.py, docs/missions.md
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -44,14 +47,40 @@ def test_planned_configs_use_the_real_driver_and_one_doa_sim(tmp_path: Path, sen
     assert "sensor" not in t
 
 
+def _pids(run: Path) -> dict[str, int]:
+    try:
+        info = json.loads((run / "fleet.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return {n: p["pid"] for n, p in info["processes"].items() if p["pid"]}
+
+
 @pytest.mark.integration
 def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tmp_path: Path):
+    """... and a1's autopilot frozen for 4 s mid-run (SIGSTOP of its simulator): its
+    link goes stale after 2 s and the bearings of that spell are refused, not used."""
     run = tmp_path / "run"
-    p = subprocess.run(
+    p = subprocess.Popen(
         [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", "1", "--duration", "18",
          "--sensor", "krakensdr", "--run-dir", str(run), "--seed", "3", "--view", "plain"],
-        cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stdout + p.stderr
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 30
+        while "base" not in _pids(run) and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(6.0)
+        sim_a1 = _pids(run)["sim-a1"]
+        os.kill(sim_a1, signal.SIGSTOP)
+        t_stop = time.time()
+        time.sleep(4.0)
+        os.kill(sim_a1, signal.SIGCONT)
+        t_cont = time.time()
+        out, err = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, out + err
     s = json.loads((run / "summary.json").read_text())
     assert s["outcome"] == "done" and s["sensor"] == "krakensdr" and len(s["rows"]) == 6
     for row in s["rows"]:
@@ -60,7 +89,7 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
         recs = list(read_log(run / f"{a}.mcap"))
         bearings = [r for r in recs if r.topic == f"local/{a}/bearing"]
         # ~10 Hz through the driver, each at its own (earlier) time, with the aligned pose
-        assert len(bearings) > 100
+        assert len(bearings) > 80
         lat = np.array([r.log_time_ns / 1e9 - r.message.time for r in bearings])
         assert np.all(lat > 0) and np.median(lat) < 0.5
         assert all(isinstance(r.message, Bearing) and r.message.relative is not None
@@ -68,8 +97,16 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
         health = [r.message for r in recs if isinstance(r.message, Health)
                   and r.message.process == a]
         c, st = health[-1].counters, health[-1].sensor
-        assert c["sensor.krakensdr.accepted"] >= c["sensor.used"] > 100
+        assert c["sensor.krakensdr.accepted"] >= c["sensor.used"] > 80
         assert st["kind"] == "krakensdr" and st["connected"] and 0 < st["latency_mean_s"] < 0.5
+        if a == "a1":
+            # stale from t_stop + 2 s (stale_after_s) to about t_cont: ~20 readings refused
+            assert c.get("sensor.stale_link", 0) >= 5, c
+            used = [r.message.time for r in bearings]
+            assert not any(t_stop + 2.5 < t < t_cont - 0.2 for t in used)
+            assert any(t > t_cont + 1.0 for t in used)  # and used again after it
+        else:
+            assert c.get("sensor.stale_link", 0) == 0
     # the recorded run replays bit for bit (bearings at their own time and pose)
     path = run / "a1.mcap"
     cfg = load_config(run / "config" / "a1.toml")

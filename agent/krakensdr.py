@@ -61,6 +61,9 @@ DEFAULT_CONFIDENCE_SIGMA: tuple[tuple[float, float], ...] = (
     (2.0, 20.0), (5.0, 10.0), (10.0, 5.0), (20.0, 2.0),
 )
 ARRAYS = ("ULA", "UCA", "VULA", "Custom")
+#: A line this much older than the last one on its frequency is a clock step back (the
+#: receiver's clock was corrected), not a repeat: accepted and counted ``clock_step``.
+CLOCK_STEP_S = 10.0
 
 
 class KrakenParseError(ReadingError):
@@ -199,7 +202,8 @@ class Parser:
         """Accepted readings of one document and a count of every outcome.
 
         Outcomes: ``accepted``, ``unchanged``, ``malformed``, ``absurd``,
-        ``wrong_frequency``, ``low_confidence``; ``empty`` when no line at all.
+        ``wrong_frequency``, ``low_confidence``; ``empty`` when no line at all;
+        ``clock_step`` (also accepted) for a line far older than the last one.
         """
         counts: Counter = Counter()
         out: list[Parsed] = []
@@ -223,9 +227,12 @@ class Parser:
                 self.errors["wrong_frequency"] = f"{k.frequency_hz:.0f} Hz"
                 continue
             key = int(round(k.frequency_hz))
-            if k.t <= self.last_t.get(key, -math.inf):
-                counts["unchanged"] += 1
-                continue
+            last = self.last_t.get(key, -math.inf)
+            if k.t <= last:
+                if last - k.t <= CLOCK_STEP_S:
+                    counts["unchanged"] += 1
+                    continue
+                counts["clock_step"] += 1
             self.last_t[key] = k.t
             if k.confidence < r.min_confidence:
                 counts["low_confidence"] += 1

@@ -85,6 +85,9 @@ def test_parser_frequency_confidence_repeats_and_sigma():
     assert out == [] and dict(c) == {"low_confidence": 1}
     out, c = p.parse("", arrival=0.0)
     assert dict(c) == {"empty": 1}
+    # the receiver's clock stepped back an hour: not a repeat for an hour
+    out, c = p.parse(format_line(1765796402.0, 10.0, 12.0, 433.92e6), arrival=1765796402.1)
+    assert len(out) == 1 and c["clock_step"] == 1 and c["accepted"] == 1
 
 
 def test_arrival_time_source_subtracts_the_frames_latency():

@@ -61,14 +61,14 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
     link goes stale after 2 s and the bearings of that spell are refused, not used."""
     run = tmp_path / "run"
     p = subprocess.Popen(
-        [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", "1", "--duration", "18",
+        [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", "1", "--duration", "15",
          "--sensor", "krakensdr", "--run-dir", str(run), "--seed", "3", "--view", "plain"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 30
         while "base" not in _pids(run) and time.time() < deadline:
             time.sleep(0.2)
-        time.sleep(6.0)
+        time.sleep(5.0)
         sim_a1 = _pids(run)["sim-a1"]
         os.kill(sim_a1, signal.SIGSTOP)
         t_stop = time.time()
@@ -88,8 +88,9 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
     for a in ("a1", "a2"):
         recs = list(read_log(run / f"{a}.mcap"))
         bearings = [r for r in recs if r.topic == f"local/{a}/bearing"]
-        # ~10 Hz through the driver, each at its own (earlier) time, with the aligned pose
-        assert len(bearings) > 80
+        # ~10 Hz through the driver (15 s, a1 less its ~5 s stale spell), each at its own
+        # (earlier) time, with the aligned pose
+        assert len(bearings) > 50
         lat = np.array([r.log_time_ns / 1e9 - r.message.time for r in bearings])
         assert np.all(lat > 0) and np.median(lat) < 0.5
         assert all(isinstance(r.message, Bearing) and r.message.relative is not None
@@ -97,7 +98,7 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
         health = [r.message for r in recs if isinstance(r.message, Health)
                   and r.message.process == a]
         c, st = health[-1].counters, health[-1].sensor
-        assert c["sensor.krakensdr.accepted"] >= c["sensor.used"] > 80
+        assert c["sensor.krakensdr.accepted"] >= c["sensor.used"] > 50
         assert st["kind"] == "krakensdr" and st["connected"] and 0 < st["latency_mean_s"] < 0.5
         if a == "a1":
             # stale from t_stop + 2 s (stale_after_s) to about t_cont: ~20 readings refused

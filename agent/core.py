@@ -40,8 +40,10 @@ One step ``step(t)``
    b. ``predict(own_pos)`` (motion model + spreading);
    c. ``update_bearing`` with every bearing buffered since the last step, in order
       (positions: the one given with the bearing, else own position when it arrived);
-   d. ``apply_consensus`` with every delivered message for this filter, in arrival
-      order; an :class:`EstimatorInputError` rejects that message only (recorded in
+   d. every delivered message for this filter fused in one pass
+      (:func:`~agent.estimators.api.fuse_consensus`: one resample of the union / one
+      sparse grid product, docs/performance.md), arrival order kept; an
+      :class:`EstimatorInputError` rejects that message only (recorded in
       ``StepOutput.rejected``);
    e. ``estimate()``;
    f. if gossip is due (every ``1 / gossip_rate_hz`` from ``t0``),
@@ -69,7 +71,7 @@ from typing import Any
 import numpy as np
 
 from agent.config import AgentConfig, FilterConfig
-from agent.estimators.api import Estimate, Estimator, EstimatorInputError
+from agent.estimators.api import Estimate, Estimator, EstimatorInputError, fuse_consensus
 from agent.geo import relative_to_global_bearing
 from agent.linkemu import LinkEmulator, LinkSpec, parse_link_spec
 from agent.sensor import SimulatedDoa
@@ -345,12 +347,10 @@ class AgentCore:
                     slot.est.update_bearing(b.pos, b.bearing, b.sigma)
             senders = []
             pending, slot.pending = slot.pending, []
-            for sender, payload in pending:
-                try:
-                    slot.est.apply_consensus(sender, payload)
-                except EstimatorInputError as e:
+            for (sender, _), err in zip(pending, fuse_consensus(slot.est, pending), strict=True):
+                if err is not None:
                     slot.rejected_total += 1
-                    rejected.append(Rejection(name, sender, str(e)[:200]))
+                    rejected.append(Rejection(name, sender, str(err)[:200]))
                     continue
                 senders.append(sender)
                 slot.last_consensus_t = t

@@ -96,7 +96,8 @@ def as_tile_payload(payload, n_tiles: int) -> tuple[np.ndarray, np.ndarray]:
         raise EstimatorInputError(
             f"tile indices out of range [0, {n_tiles}): min {idx.min()}, max {idx.max()}"
         )
-    if np.unique(idx).size != idx.size:
+    srt = np.sort(idx)  # (np.unique hashes: ~10x slower for a few thousand indices)
+    if np.any(srt[1:] == srt[:-1]):
         raise EstimatorInputError("tile indices: duplicates")
     prob = prob.astype(np.float64)
     if not np.all(np.isfinite(prob)) or prob.min() < 0.0:

@@ -12,12 +12,19 @@ A step of an agent, in order (the paper's Methods section):
     ``update_bearing(agent_pos, bearing)`` measurement update + resample
     ``consensus_payload()`` / ``apply_consensus(sender, payload)`` when gossiping
     ``estimate()``                         what the agent publishes
+
+Every consensus message that arrived within one step is fused in one call of
+:func:`fuse_consensus` (the agent core's entry point): an estimator that defines
+``apply_consensus_batch`` fuses them in one pass (docs/performance.md, "One-pass
+fusion"); any other applies them one by one with ``apply_consensus``
+(:func:`apply_one_by_one`), so every kind keeps working.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -95,8 +102,47 @@ class Estimator(Protocol):
         Raises :class:`EstimatorInputError` (state untouched) for a malformed payload.
         """
 
+    def apply_consensus_batch(
+        self, messages: Sequence[tuple[str, Any]]
+    ) -> list[EstimatorInputError | None]:
+        """Fuse every ``(sender, payload)`` that arrived within one step, in one pass.
+
+        Returns one entry per message, in order: None if it was fused, else the
+        :class:`EstimatorInputError` that refused it (the others are still fused).
+        This default (for subclasses of :class:`Estimator`) applies them one by one.
+        """
+        return apply_one_by_one(self, messages)
+
     def set_dropout(self, active: bool) -> None:
         """Enter/leave dropout mode (spreading scale 1 while active)."""
 
     def estimate(self) -> Estimate:
         """The current estimate."""
+
+
+def apply_one_by_one(
+    est: Estimator, messages: Sequence[tuple[str, Any]]
+) -> list[EstimatorInputError | None]:
+    """``apply_consensus`` on each message in order; a refusal skips that message only."""
+    out: list[EstimatorInputError | None] = []
+    for sender, payload in messages:
+        try:
+            est.apply_consensus(sender, payload)
+        except EstimatorInputError as e:
+            out.append(e)
+        else:
+            out.append(None)
+    return out
+
+
+def fuse_consensus(
+    est: Estimator, messages: Sequence[tuple[str, Any]]
+) -> list[EstimatorInputError | None]:
+    """Fuse one step's messages: ``est.apply_consensus_batch`` if it has one, else one
+    by one. One entry per message: None (fused) or the error that refused it."""
+    if not messages:
+        return []
+    batch = getattr(est, "apply_consensus_batch", None)
+    if batch is None:
+        return apply_one_by_one(est, messages)
+    return list(batch(messages))

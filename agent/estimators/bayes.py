@@ -12,7 +12,10 @@
 * Consensus: the sender's tile probabilities, sparsified (see :meth:`consensus_payload`);
   the receiver multiplies and normalises (``fusion="product"``, the paper's rule), or
   divides out the information it already shares with that sender
-  (``fusion="channel"``, the channel filter of Grime & Durrant-Whyte 1994).
+  (``fusion="channel"``, the channel filter of Grime & Durrant-Whyte 1994). The
+  product of every message of a step is one sparse pass over the listed tiles
+  (:meth:`apply_consensus_batch`, docs/performance.md); the channel filter is dense and
+  applies messages one by one.
 * Underflow guards: every probability is floored at ``floor`` (1e-300) after each
   update, products are formed in the log domain and normalised by their maximum, so an
   all-zero product cannot occur; a measurement whose linear product underflows is
@@ -25,8 +28,8 @@ from __future__ import annotations
 import numpy as np
 
 from ._validate import as_point, as_positive, as_tile_payload
-from .api import Area, Estimate
-from .dispersion import dispersion_from_moments, lambda_max
+from .api import Area, Estimate, EstimatorInputError, apply_one_by_one
+from .dispersion import dispersion_from_moments, lambda_max, mixture_moments
 from .hexgrid import HexGrid
 from .likelihood import bearing_log_likelihood, normalise_log_weights
 from .motion import step_variance
@@ -73,6 +76,13 @@ class HexBayesFilter:
         self.sparsify_rel, self.floor = float(sparsify_rel), float(floor)
         self._log_floor = float(np.log(floor))
         self._p = np.full(self.grid.shape, 1.0 / self.grid.n)
+        # moment basis (1, x, y, xx, xy, yy) of the tile centres about their mean:
+        # moments of any distribution are one (6, n) @ (n,) product, a sparse message's
+        # only touch its listed tiles (plus the basis' precomputed row sums)
+        self._c0 = self.grid.centres.mean(axis=0)
+        x, y = (self.grid.centres - self._c0).T
+        self._basis = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+        self._basis_sum = self._basis.sum(axis=1)
         self._channels: dict[str, np.ndarray] = {}  # sender -> shared distribution (nr, nc)
         self._last_sent: np.ndarray | None = None
         self._lambda_max: float | None = None
@@ -84,11 +94,16 @@ class HexBayesFilter:
         for _ in range(self.substeps):
             p += self._a_sub * self.grid.laplacian(p)
 
+    def _from_sums(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and covariance from the weighted basis sums ``v`` (6,)."""
+        v = v / v[0]
+        m = v[1:3]
+        cov = np.array([[v[3], v[4]], [v[4], v[5]]]) - np.outer(m, m)
+        return m + self._c0, cov
+
     def _moments(self, p_flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c = self.grid.centres
-        mean = p_flat @ c
-        d = c - mean
-        return mean, (d * p_flat[:, None]).T @ d
+        """Mean and covariance of a tile distribution (one pass over the grid)."""
+        return self._from_sums(self._basis @ p_flat)
 
     def _set_from_log(self, logp: np.ndarray) -> None:
         w, _ = normalise_log_weights(logp.ravel())
@@ -101,9 +116,7 @@ class HexBayesFilter:
         Tiles not sent share the mass the message does not account for
         (``1 - sum(probs)``) evenly, floored at ``floor``; the result is normalised.
         """
-        n, k = self.grid.n, idx.size
-        fill = max((1.0 - float(probs.sum())) / (n - k), self.floor) if k < n else self.floor
-        m = np.full(n, fill)
+        m = np.full(self.grid.n, self._fill(idx, probs))
         m[idx] = np.maximum(probs, self.floor)
         m /= m.sum()
         return m.reshape(self.grid.shape)
@@ -161,6 +174,11 @@ class HexBayesFilter:
 
     def apply_consensus(self, sender: str, payload) -> None:
         """Fuse a neighbour's tile message: product (default) or channel filter."""
+        if self.fusion == "product":
+            err = self.apply_consensus_batch([(sender, payload)])[0]
+            if err is not None:
+                raise err
+            return
         check_sender(sender)
         idx, probs = as_tile_payload(payload, self.grid.n)
         m = self.densify(idx, probs)
@@ -169,13 +187,81 @@ class HexBayesFilter:
         mr, cr = self._moments(m.ravel())
         lam = lambda_max(dispersion_from_moments(mo, co, mr, cr))
         logp = np.log(own) + np.log(m.ravel())
-        if self.fusion == "channel":
-            common = self._channels.get(sender, self._last_sent)
-            if common is not None:
-                logp -= np.log(np.maximum(common.ravel(), self.floor))
-            self._channels[sender] = m.copy()
+        common = self._channels.get(sender, self._last_sent)
+        if common is not None:
+            logp -= np.log(np.maximum(common.ravel(), self.floor))
+        self._channels[sender] = m.copy()
         self._set_from_log(logp)
         self._lambda_max = lam
+
+    def _fill(self, idx: np.ndarray, probs: np.ndarray) -> float:
+        """The value :meth:`densify` gives the tiles a message does not list."""
+        n, k = self.grid.n, idx.size
+        return max((1.0 - float(probs.sum())) / (n - k), self.floor) if k < n else self.floor
+
+    def _message_moments(self, idx: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray,
+                                                                           np.ndarray]:
+        """Mean and covariance of the densified message in O(K) (no dense grid)."""
+        fill = self._fill(idx, probs)
+        bk = self._basis[:, idx]
+        v = bk @ (np.maximum(probs, self.floor) - fill) + fill * self._basis_sum
+        return self._from_sums(v)
+
+    def apply_consensus_batch(self, messages) -> list[EstimatorInputError | None]:
+        """Multiply in every tile message of a step at once (``fusion="product"``).
+
+        Message j lists tiles ``I_j`` with probabilities ``pi_j``; densified, every other
+        tile holds ``f_j`` (:meth:`densify`). Up to normalisation the product is
+        ``p(x) prod_j g_j(x)`` with ``g_j = max(pi_jx, floor) / f_j`` on ``I_j`` and 1
+        elsewhere, so only the union ``U`` of the listed tiles changes relative to the
+        rest: the log-ratios are summed per tile over ``U`` (``bincount``), the new
+        values formed there in the log domain, and the grid renormalised by one scalar
+        (the unlisted tiles' total is known without visiting them). ``lambda_max(E)``:
+        own posterior vs the equal mixture of the messages, moments in O(K).
+        The channel filter applies messages one by one (dense).
+        """
+        if self.fusion != "product":
+            return apply_one_by_one(self, messages)
+        errors: list[EstimatorInputError | None] = []
+        parsed: list[tuple[np.ndarray, np.ndarray]] = []
+        for sender, payload in messages:
+            try:
+                check_sender(sender)
+                parsed.append(as_tile_payload(payload, self.grid.n))
+            except EstimatorInputError as e:
+                errors.append(e)
+            else:
+                errors.append(None)
+        if not parsed:
+            return errors
+        p = self._p.ravel()  # a view: updated in place
+        mo, co = self._moments(p)
+        mom = [self._message_moments(i, q) for i, q in parsed]
+        mr, cr = mixture_moments([x[0] for x in mom], [x[1] for x in mom])
+        lam = lambda_max(dispersion_from_moments(mo, co, mr, cr))
+        idx = np.concatenate([i for i, _ in parsed])
+        logr = np.concatenate([np.log(np.maximum(q, self.floor)) - np.log(self._fill(i, q))
+                               for i, q in parsed])
+        if len(parsed) == 1:
+            tiles, log_g = idx, logr  # a message's indices are unique (validated)
+        else:  # sum the log-ratios per tile; O(n) only as zeroed scratch, no arithmetic
+            hit = np.zeros(self.grid.n, dtype=bool)
+            hit[idx] = True
+            tiles = np.flatnonzero(hit)
+            log_g = np.bincount(idx, weights=logr, minlength=self.grid.n)[tiles]
+        pu = p[tiles]
+        rest = max(float(p.sum()) - float(pu.sum()), 0.0)  # mass of the unlisted tiles
+        logu = np.log(pu) + log_g
+        c = float(logu.max())
+        if rest > 0.0:
+            c = max(c, float(np.log(rest)))
+        newu = np.exp(logu - c)
+        z = float(newu.sum()) + rest * float(np.exp(-c))
+        p *= float(np.exp(-c)) / z  # the unlisted tiles: one scalar scale
+        p[tiles] = newu / z
+        np.maximum(p, self.floor, out=p)
+        self._lambda_max = lam
+        return errors
 
     def set_dropout(self, active: bool) -> None:
         self._dropout = bool(active)

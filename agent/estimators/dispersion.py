@@ -33,6 +33,32 @@ def dispersion_from_moments(mp, cp, mq, cq) -> np.ndarray:
     return np.asarray(cp, float) + np.asarray(cq, float) + np.outer(dm, dm)
 
 
+def mixture_moments(means, covs, weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (2,) and covariance (2, 2) of a mixture of components with the given means
+    (n, 2), covariances (n, 2, 2) and weights (n,) (equal if None):
+    ``m = sum_j w_j m_j``, ``C = sum_j w_j (C_j + (m_j - m)(m_j - m)^T)``."""
+    means = np.asarray(means, dtype=np.float64).reshape(-1, 2)
+    covs = np.asarray(covs, dtype=np.float64).reshape(-1, 2, 2)
+    n = means.shape[0]
+    w = np.full(n, 1.0 / n) if weights is None else np.asarray(weights, float) / np.sum(weights)
+    m = w @ means
+    d = means - m
+    c = np.einsum("j,jab->ab", w, covs) + (d * w[:, None]).T @ d
+    return m, c
+
+
+def dispersion_mixture(p: np.ndarray, clouds) -> np.ndarray:
+    """E of eq. (3) between ``p`` and the equal-weight mixture of ``clouds`` (the
+    neighbours' sets fused in one step): ``E = C_p + C_mix + (m_p - m_mix)(...)^T``,
+    O(M + sum N_j). With one cloud it is :func:`dispersion_fast`."""
+    if len(clouds) == 1:
+        return dispersion_fast(p, clouds[0])
+    mp, cp = _moments(p)
+    mom = [_moments(q) for q in clouds]
+    mq, cq = mixture_moments([x[0] for x in mom], [x[1] for x in mom])
+    return dispersion_from_moments(mp, cp, mq, cq)
+
+
 def dispersion_naive(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """E of eq. (3) by its definition, O(MN) (tests only)."""
     p = np.asarray(p, dtype=np.float64)

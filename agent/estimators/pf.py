@@ -19,7 +19,7 @@ import numpy as np
 from .. import geo
 from ._validate import as_cloud, as_point, as_positive, as_scalar
 from .api import Area, Estimate, EstimatorInputError
-from .dispersion import dispersion_fast, lambda_max
+from .dispersion import dispersion_mixture, lambda_max
 from .likelihood import bearing_log_likelihood, normalise_log_weights
 from .motion import random_walk
 from .resample import resample
@@ -135,15 +135,8 @@ class ParticleFilter:
         idx = np.sort(self.rng.choice(self.M, size=k, replace=False))
         return self._p[idx].copy()
 
-    def apply_consensus(self, sender: str, payload) -> None:
-        """Resample M from own (weight 1 each) + received (weight M / M_j each).
-
-        ``payload``: (M_j, 2) finite float array of positions, ``M_j >= 1``, every one
-        within the search area grown by its diagonal on each side (a cloud can drift out
-        of the area, but not that far: a particle beyond it is a faulty sender's, and one
-        such particle would drag a spread cloud along its line of bearing for minutes).
-        Also records ``lambda_max(E)`` of eq. (3) between the own set and the received one.
-        """
+    def _received(self, sender, payload) -> np.ndarray:
+        """A neighbour's subset, validated (see :meth:`apply_consensus`)."""
         check_sender(sender)
         q = as_cloud(payload, "received particles")
         if q.shape[0] > MAX_RECEIVED:
@@ -154,13 +147,55 @@ class ParticleFilter:
                 f"received particles: outside the plausible region {lo.tolist()}..{hi.tolist()}"
                 " (search area grown by its diagonal)"
             )
-        lam = lambda_max(dispersion_fast(self._p, q))
-        m, mj = self.M, q.shape[0]
-        w = np.empty(m + mj)
-        w[:m] = 0.5 / m  # weight 1 each, normalised by the union's total 2M
-        w[m:] = 0.5 / mj  # weight M / M_j each
-        self._p = resample(np.concatenate((self._p, q)), w, m, self.rng, self.resampling)
+        return q
+
+    def apply_consensus(self, sender: str, payload) -> None:
+        """Resample M from own (weight 1 each) + received (weight M / M_j each).
+
+        ``payload``: (M_j, 2) finite float array of positions, ``M_j >= 1``, every one
+        within the search area grown by its diagonal on each side (a cloud can drift out
+        of the area, but not that far: a particle beyond it is a faulty sender's, and one
+        such particle would drag a spread cloud along its line of bearing for minutes).
+        Also records ``lambda_max(E)`` of eq. (3) between the own set and the received one.
+        """
+        err = self.apply_consensus_batch([(sender, payload)])[0]
+        if err is not None:
+            raise err
+
+    def apply_consensus_batch(self, messages) -> list[EstimatorInputError | None]:
+        """Fuse the ``n`` subsets of one step in one resample (docs/performance.md).
+
+        The union of the own M particles (weight 1 each) and every received subset j
+        (weight ``M / M_j`` each) is resampled to M once: normalised weights
+        ``1 / ((n + 1) M)`` and ``1 / ((n + 1) M_j)``, in expectation the equal mixture
+        ``(p_i + sum_j p_j) / (n + 1)``; for ``n = 1`` exactly :meth:`apply_consensus` of
+        the paper (the same draws for the same seed). ``lambda_max(E)`` is taken between
+        the own set and the equal mixture of the received sets. A malformed message is
+        refused (its entry is the error) and the rest are fused.
+        """
+        errors: list[EstimatorInputError | None] = []
+        clouds: list[np.ndarray] = []
+        for sender, payload in messages:
+            try:
+                clouds.append(self._received(sender, payload))
+            except EstimatorInputError as e:
+                errors.append(e)
+            else:
+                errors.append(None)
+        if not clouds:
+            return errors
+        lam = lambda_max(dispersion_mixture(self._p, clouds))
+        m, share = self.M, 1.0 / (len(clouds) + 1)
+        sizes = [q.shape[0] for q in clouds]
+        w = np.empty(m + sum(sizes))
+        w[:m] = share / m  # weight 1 each, normalised by the union's total (n + 1) M
+        o = m
+        for mj in sizes:
+            w[o : o + mj] = share / mj  # weight M / M_j each
+            o += mj
+        self._p = resample(np.concatenate((self._p, *clouds)), w, m, self.rng, self.resampling)
         self._lambda_max = lam
+        return errors
 
     def set_dropout(self, active: bool) -> None:
         self._dropout = bool(active)

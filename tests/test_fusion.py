@@ -1,0 +1,225 @@
+"""One-pass consensus fusion (issue 15): every message of a step fused at once.
+
+Pure estimator tests: the particle filter's one resample of the union with the
+generalised M/M_j weights, the Bayes grid's sparse product, the one-by-one default for
+kinds without a batch entry point, and the agent core calling it once per step.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from agent.config import parse_config
+from agent.core import AgentCore
+from agent.estimators import Area, EstimatorInputError, make_estimator
+from agent.estimators.api import apply_one_by_one, fuse_consensus
+from agent.estimators.dispersion import dispersion_fast, dispersion_mixture, lambda_max
+from agent.estimators.resample import resample
+
+AREA = Area(-100.0, -100.0, 100.0, 100.0)
+
+
+def _cluster(centre, n, rng, spread=0.5):
+    return (np.asarray(centre) + rng.normal(0.0, spread, (n, 2))).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- particle filter
+def test_pf_one_message_is_the_papers_rule_draw_for_draw():
+    """n = 1: own weight 1/(2M), received 1/(2 M_j), one resample (the rule of issue 2),
+    with the same generator state: identical particles, so replays stay bit for bit."""
+    rng = np.random.default_rng(0)
+    f = make_estimator("pf", {"M": 500, "M_j": 50}, AREA, np.random.default_rng(1))
+    ref_rng = copy.deepcopy(f.rng)
+    own = f.particles
+    q = _cluster([10, 10], 50, rng)
+    assert f.apply_consensus_batch([("a2", q)]) == [None]
+    w = np.r_[np.full(500, 0.5 / 500), np.full(50, 0.5 / 50)]
+    expected = resample(np.concatenate((own, q)), w, 500, ref_rng, "multinomial")
+    np.testing.assert_array_equal(f.particles, expected)
+    assert f.estimate().lambda_max == lambda_max(dispersion_fast(own, q))
+
+
+@pytest.mark.parametrize("n", [1, 3, 7])
+def test_pf_batch_is_the_equal_mixture(n):
+    """Own cloud and n received clouds in separate places: after one fused step each
+    holds 1/(n+1) of the particles in expectation. M = 20,000: the share's binomial std
+    is at most sqrt(0.25/20000) = 0.0035; tolerance 0.018 is 5 std."""
+    rng = np.random.default_rng(n)
+    f = make_estimator("pf", {"M": 20_000, "M_j": 100}, AREA, np.random.default_rng(7))
+    f._p = _cluster([0, 0], 20_000, rng)
+    centres = [(30.0 * np.cos(a), 30.0 * np.sin(a)) for a in np.arange(n) * 2 * np.pi / n]
+    sizes = [100, 40, 250, 100, 10, 100, 77][:n]  # M_j may differ per sender
+    msgs = [(f"a{j}", _cluster(c, s, rng)) for j, (c, s) in enumerate(zip(centres, sizes,
+                                                                          strict=True))]
+    assert f.apply_consensus_batch(msgs) == [None] * n
+    p = f.particles
+    assert p.shape == (20_000, 2)
+    near_own = np.mean(np.hypot(p[:, 0], p[:, 1]) < 10)
+    assert abs(near_own - 1 / (n + 1)) < 0.018
+    for c in centres:
+        share = np.mean(np.hypot(p[:, 0] - c[0], p[:, 1] - c[1]) < 10)
+        assert abs(share - 1 / (n + 1)) < 0.018
+
+
+def test_pf_batch_refuses_bad_messages_and_fuses_the_rest():
+    rng = np.random.default_rng(3)
+    f = make_estimator("pf", {"M": 1000}, AREA, np.random.default_rng(4))
+    f._p = _cluster([0, 0], 1000, rng)
+    good = _cluster([40, 0], 100, rng)
+    out = f.apply_consensus_batch([("a2", np.full((5, 2), np.nan)), ("a3", good),
+                                   ("", good), ("a4", np.full((5, 2), 1e6))])
+    assert out[1] is None
+    assert all(isinstance(out[i], EstimatorInputError) for i in (0, 2, 3))
+    share = np.mean(f.particles[:, 0] > 20)  # one good message: half, std 0.016
+    assert abs(share - 0.5) < 0.08
+    before = f.particles
+    assert isinstance(f.apply_consensus_batch([("a2", None)])[0], EstimatorInputError)
+    np.testing.assert_array_equal(f.particles, before)  # nothing valid: untouched
+
+
+def test_dispersion_of_a_mixture_matches_the_pooled_definition():
+    """Equal-size clouds: the equal mixture is the pooled set, E by its definition."""
+    rng = np.random.default_rng(9)
+    p = _cluster([0, 0], 300, rng, 2.0)
+    qs = [_cluster(c, 200, rng, 1.0) for c in ([5, 0], [0, 8], [-3, -3])]
+    pooled = np.concatenate(qs)
+    np.testing.assert_allclose(dispersion_mixture(p, qs), dispersion_fast(p, pooled),
+                               rtol=1e-9)
+    np.testing.assert_array_equal(dispersion_mixture(p, qs[:1]), dispersion_fast(p, qs[0]))
+
+
+# --------------------------------------------------------------------------- Bayes grid
+def _bayes_fleet(n):
+    area = Area(-60.0, -20.0, 60.0, 100.0)
+    fs = [make_estimator("bayes", {}, area, np.random.default_rng(i)) for i in range(n)]
+    target = np.array([10.0, 50.0])
+    for k, f in enumerate(fs):
+        a = np.array([-50.0 + 100.0 * k / max(1, n - 1), 0.0])
+        for _ in range(5):
+            f.predict(a)
+            f.update_bearing(a, float(np.arctan2(*(target - a)[::-1])))
+    return fs
+
+
+def _dense_product(f, payloads):
+    """The reference: own x every densified message, normalised, floored."""
+    logp = np.log(f.probabilities)
+    for idx, probs in payloads:
+        m = f.densify(np.asarray(idx, np.int64), np.asarray(probs, np.float64))
+        logp += np.log(m.ravel())
+    w = np.exp(logp - logp.max())
+    return np.maximum(w / w.sum(), f.floor)
+
+
+@pytest.mark.parametrize("n", [1, 4])
+def test_bayes_batch_equals_the_dense_product(n):
+    """The sparse pass gives the dense product of every message (float64 rounding:
+    rtol 1e-9 on every tile with probability above 1e-12)."""
+    fs = _bayes_fleet(n + 1)
+    payloads = [g.consensus_payload() for g in fs[1:]]
+    f = fs[0]
+    expected = _dense_product(f, payloads)
+    old = f.probabilities
+    assert f.apply_consensus_batch([(f"a{j}", pl) for j, pl in enumerate(payloads)]) == \
+        [None] * n
+    got = f.probabilities
+    big = expected > 1e-12
+    np.testing.assert_allclose(got[big], expected[big], rtol=1e-9)
+    assert abs(got.sum() - 1.0) < 1e-12
+    listed = np.zeros(got.size, bool)
+    for idx, _ in payloads:
+        listed[idx] = True
+    # the tiles no message lists keep their relative values (one common scale)
+    ratio = got[~listed & (old > 1e-200)] / old[~listed & (old > 1e-200)]
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-12)
+
+
+def test_bayes_one_message_matches_apply_consensus_and_refuses_bad_ones():
+    fs = _bayes_fleet(3)
+    pl = fs[1].consensus_payload()
+    f, g = fs[0], copy.deepcopy(fs[0])
+    f.apply_consensus("a2", pl)
+    out = g.apply_consensus_batch([("a3", (np.array([0, 0]), np.array([0.1, 0.1]))),
+                                   ("a2", pl)])
+    assert isinstance(out[0], EstimatorInputError) and out[1] is None
+    np.testing.assert_array_equal(f.probabilities, g.probabilities)
+    assert f.estimate().lambda_max == g.estimate().lambda_max
+
+
+def test_bayes_channel_fusion_applies_one_by_one():
+    fs = _bayes_fleet(3)
+    f = make_estimator("bayes", {"fusion": "channel"}, fs[0].area, np.random.default_rng(0))
+    g = copy.deepcopy(f)
+    msgs = [("a2", fs[1].consensus_payload()), ("a3", fs[2].consensus_payload())]
+    assert f.apply_consensus_batch(msgs) == [None, None]
+    for s, pl in msgs:
+        g.apply_consensus(s, pl)
+    np.testing.assert_array_equal(f.probabilities, g.probabilities)
+
+
+# --------------------------------------------------------------------------- the contract
+class _OneByOne:
+    """A kind without a batch entry point (like any kind written before issue 15)."""
+
+    kind = "pf"
+
+    def __init__(self) -> None:
+        self.applied: list[str] = []
+
+    def apply_consensus(self, sender, payload) -> None:
+        if payload is None:
+            raise EstimatorInputError("bad")
+        self.applied.append(sender)
+
+
+def test_fuse_consensus_falls_back_to_one_by_one():
+    e = _OneByOne()
+    out = fuse_consensus(e, [("a2", 1), ("a3", None), ("a4", 2)])
+    assert e.applied == ["a2", "a4"]
+    assert out[0] is None and isinstance(out[1], EstimatorInputError) and out[2] is None
+    assert fuse_consensus(e, []) == []
+    assert apply_one_by_one(e, [("a5", 3)]) == [None] and e.applied[-1] == "a5"
+
+
+def test_core_fuses_a_steps_messages_in_one_call():
+    """Three senders' messages arrive before a step: one batch call with all three, in
+    arrival order; a refused one is reported as a rejection, the others as applied."""
+    calls: list[list[str]] = []
+
+    class Spy:
+        kind = "pf"
+
+        def __init__(self, inner) -> None:
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def apply_consensus_batch(self, messages):
+            calls.append([s for s, _ in messages])
+            return self.inner.apply_consensus_batch(messages)
+
+    def factory(kind, params, area, rng):
+        return Spy(make_estimator(kind, params, area, rng))
+
+    cfg = parse_config({
+        "seed": 1, "vehicle": {"id": "a1"}, "mavlink": {"endpoint": "udpin:127.0.0.1:1"},
+        "datum": {"lat": 41.7, "lon": -71.3},
+        "area": {"xmin": -100, "ymin": -20, "xmax": 100, "ymax": 120},
+        "sensor": {"sigma_deg": 2.0},
+        "filters": {"pf": {"num_particles": 500}},
+    })
+    core = AgentCore(cfg, estimator_factory=factory)
+    core.on_own_state(0.0, np.array([0.0, 0.0]), 0.0)
+    core.step(0.0)
+    rng = np.random.default_rng(2)
+    for s in ("a2", "a3", "a4"):
+        assert core.on_consensus(0.05, s, "pf", _cluster([10, 50], 100, rng)).accepted
+    core.on_consensus(0.06, "a5", "pf", np.full((3, 2), np.nan))
+    out = core.step(0.1)
+    assert calls[-1] == ["a2", "a3", "a4", "a5"]
+    assert out.filters[0].consensus_applied == ("a2", "a3", "a4")
+    assert [(r.sender, r.filter) for r in out.rejected] == [("a5", "pf")]

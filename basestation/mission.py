@@ -30,7 +30,7 @@ from protocol.linkspec import parse_links as _parse_links
 ROLES = ("agent", "target")
 STEP_KINDS = ("goto", "waypoints", "back_and_forth", "loop", "orbit", "station_keep")
 _ID_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,31}$")
-MAX_AGENTS = 6
+MAX_AGENTS = 16  # pfleet loopback runs up to 16 on one 2-core machine (docs/performance.md)
 
 Point = tuple[float, float]
 

@@ -294,7 +294,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--mission", default="1",
                    help="mission number 1-4 (sim/missions) or a mission file (default 1)")
     p.add_argument("--agents", type=int, default=2, metavar="K",
-                   help="number of agents, 1-6 (default 2; beyond those listed: default layout)")
+                   help="number of agents, 1-16 (default 2; beyond those listed: default layout)")
     p.add_argument("--duration", type=float, default=60.0, metavar="S",
                    help="seconds to run after start-up (default 60)")
     p.add_argument("--run-dir", default=None, metavar="DIR",

@@ -73,6 +73,24 @@ def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
     assert "filters" not in d and d["vehicle"]["role"] == "target"
 
 
+def test_sixteen_agent_fleet_plan(tmp_path: Path) -> None:
+    """K = 16 (issue 15): 35 processes, one port each, every vehicle process connected to
+    all the others, the mission's default rates and 2,000 particles on every agent, and
+    the written mission reloads as the fleet run."""
+    m = with_agents(sim.missions.load(1), 16)
+    fleet = plan(m, tmp_path, seed=1, particles=None, view="none", duration=10.0)
+    kinds = [p.kind for p in fleet.procs]
+    assert kinds.count("vehicle-sim") == 17 and kinds.count("agent") == 16
+    assert kinds.count("target") == 1 and kinds.count("base") == 1
+    assert len(set(fleet.endpoints.values())) == 18
+    for v in m.agents:
+        cfg = parse_config(tomllib.loads((tmp_path / "config" / f"{v.id}.toml").read_text()),
+                           tmp_path)
+        assert len(cfg.zenoh.connect) == 17 and cfg.step_rate_hz == m.agent.step_hz
+        assert cfg.filter("pf").params["M"] == 2000 and cfg.filter("pf").gossip_rate_hz == 2.0
+    assert load_mission(tmp_path / "mission.toml") == m
+
+
 def _gone(pid: int) -> bool:
     try:
         os.kill(pid, 0)

@@ -109,7 +109,45 @@ def test_default_layout_extends_the_baseline() -> None:
     one = with_agents(m, 1)
     assert [v.id for v in one.agents] == ["a1"] and one.target.id == "t"
     with pytest.raises(MissionError):
-        with_agents(m, 7)
+        with_agents(m, 17)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_sixteen_agents_for_every_mission(n: int) -> None:
+    """K = 16 (issue 15): distinct ids, sysids and starts (> 5 m apart), every added
+    agent on the mission's shore line, and its dropouts only name agents it has."""
+    import sim.missions
+
+    m = sim.missions.load(n)
+    k16 = with_agents(m, 16)
+    ids = [v.id for v in k16.agents]
+    assert len(ids) == 16 and len(set(ids)) == 16
+    assert ids[: len(m.agents)] == [v.id for v in m.agents]  # the listed ones first
+    assert len({v.sysid for v in k16.vehicles}) == 17
+    assert all(1 <= v.sysid <= 255 for v in k16.vehicles)
+    starts = [v.start for v in k16.vehicles]
+    assert min(math.dist(p, q) for i, p in enumerate(starts) for q in starts[i + 1:]) > 5.0
+    first, last = m.agents[0].start, m.agents[-1].start
+    for v in k16.agents[len(m.agents):]:  # collinear with the first and last listed
+        cross = (last[0] - first[0]) * (v.start[1] - first[1]) - \
+            (last[1] - first[1]) * (v.start[0] - first[0])
+        assert abs(cross) < 1e-6 * max(1.0, math.dist(first, last) ** 2)
+    for d in k16.dropouts:
+        assert all(x == "*" or set(x.split(">")) <= set(ids) for x in d.links)
+
+
+def test_a_mission_listing_sixteen_agents_keeps_its_layout() -> None:
+    """A mission that lists more agents than K uses its own first K; listing 16 is valid."""
+    extra = "".join(
+        f'[vehicles.b{i}]\nrole = "agent"\nsysid = {20 + i}\nstart = [{10.0 * i}, -30.0]\n'
+        for i in range(14))
+    m = parse(BASE + extra)
+    assert len(m.agents) == 16
+    k12 = with_agents(m, 12)
+    assert [v.id for v in k12.agents] == [v.id for v in m.agents][:12]
+    assert [v.start for v in k12.agents] == [v.start for v in m.agents][:12]
+    with pytest.raises(MissionError, match="1 to 16 agents"):
+        parse(BASE + extra + '[vehicles.c1]\nrole = "agent"\nsysid = 99\nstart = [0, -60]\n')
 
 
 def test_fewer_agents_drop_their_links() -> None:

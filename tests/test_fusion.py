@@ -105,19 +105,20 @@ def _bayes_fleet(n):
 
 
 def _dense_product(f, payloads):
-    """The reference: own x every densified message, normalised, floored."""
+    """The reference: own x the geometric mean of the densified messages, normalised,
+    floored (for one message the paper's own x message)."""
     logp = np.log(f.probabilities)
     for idx, probs in payloads:
         m = f.densify(np.asarray(idx, np.int64), np.asarray(probs, np.float64))
-        logp += np.log(m.ravel())
+        logp += np.log(m.ravel()) / len(payloads)
     w = np.exp(logp - logp.max())
     return np.maximum(w / w.sum(), f.floor)
 
 
 @pytest.mark.parametrize("n", [1, 4])
 def test_bayes_batch_equals_the_dense_product(n):
-    """The sparse pass gives the dense product of every message (float64 rounding:
-    rtol 1e-9 on every tile with probability above 1e-12)."""
+    """The sparse pass gives the dense own x geometric mean of the messages (float64
+    rounding: rtol 1e-9 on every tile with probability above 1e-12)."""
     fs = _bayes_fleet(n + 1)
     payloads = [g.consensus_payload() for g in fs[1:]]
     f = fs[0]
@@ -135,6 +136,17 @@ def test_bayes_batch_equals_the_dense_product(n):
     # the tiles no message lists keep their relative values (one common scale)
     ratio = got[~listed & (old > 1e-200)] / old[~listed & (old > 1e-200)]
     np.testing.assert_allclose(ratio, ratio[0], rtol=1e-12)
+
+
+def test_bayes_the_same_message_n_times_counts_once():
+    """Geometric mean: n copies of one message fuse like that message alone (plain
+    multiplication would raise it to the n-th power)."""
+    fs = _bayes_fleet(2)
+    pl = fs[1].consensus_payload()
+    f, g = fs[0], copy.deepcopy(fs[0])
+    f.apply_consensus_batch([("a2", pl)])
+    g.apply_consensus_batch([("a2", pl), ("a3", pl), ("a4", pl)])
+    np.testing.assert_allclose(g.probabilities, f.probabilities, rtol=1e-9, atol=1e-300)
 
 
 def test_bayes_one_message_matches_apply_consensus_and_refuses_bad_ones():

@@ -13,9 +13,9 @@
   the receiver multiplies and normalises (``fusion="product"``, the paper's rule), or
   divides out the information it already shares with that sender
   (``fusion="channel"``, the channel filter of Grime & Durrant-Whyte 1994). The
-  product of every message of a step is one sparse pass over the listed tiles
-  (:meth:`apply_consensus_batch`, docs/performance.md); the channel filter is dense and
-  applies messages one by one.
+  messages of a step are fused in one sparse product over the listed tiles, own grid
+  times their geometric mean (:meth:`apply_consensus_batch`, docs/performance.md); the
+  channel filter is dense and applies messages one by one.
 * Underflow guards: every probability is floored at ``floor`` (1e-300) after each
   update, products are formed in the log domain and normalised by their maximum, so an
   all-zero product cannot occur; a measurement whose linear product underflows is
@@ -208,17 +208,20 @@ class HexBayesFilter:
         return self._from_sums(v)
 
     def apply_consensus_batch(self, messages) -> list[EstimatorInputError | None]:
-        """Multiply in every tile message of a step at once (``fusion="product"``).
+        """One product per step with the step's n tile messages (``fusion="product"``).
 
+        ``p_new ∝ p · (prod_j m_j)^(1/n)``: the own grid times the geometric mean of the
+        messages (for ``n = 1`` the paper's product ``p · m``). Multiplying all n in
+        would count the information the neighbours share (they fuse each other) n times
+        per step, which makes the grid overconfident as K grows (docs/performance.md).
         Message j lists tiles ``I_j`` with probabilities ``pi_j``; densified, every other
-        tile holds ``f_j`` (:meth:`densify`). Up to normalisation the product is
-        ``p(x) prod_j g_j(x)`` with ``g_j = max(pi_jx, floor) / f_j`` on ``I_j`` and 1
-        elsewhere, so only the union ``U`` of the listed tiles changes relative to the
-        rest: the log-ratios are summed per tile over ``U`` (``bincount``), the new
-        values formed there in the log domain, and the grid renormalised by one scalar
-        (the unlisted tiles' total is known without visiting them). ``lambda_max(E)``:
-        own posterior vs the equal mixture of the messages, moments in O(K).
-        The channel filter applies messages one by one (dense).
+        tile holds ``f_j`` (:meth:`densify`), so up to normalisation ``m_j = g_j`` with
+        ``g_j = max(pi_jx, floor) / f_j`` on ``I_j`` and 1 elsewhere, and only the union
+        ``U`` of the listed tiles changes relative to the rest: the mean log-ratio per
+        tile of ``U`` (``bincount``), the new values there in the log domain, and the
+        grid renormalised by one scalar (the unlisted tiles' total is known without
+        visiting them). ``lambda_max(E)``: own posterior vs the equal mixture of the
+        messages, moments in O(K). The channel filter applies messages one by one.
         """
         if self.fusion != "product":
             return apply_one_by_one(self, messages)
@@ -244,11 +247,12 @@ class HexBayesFilter:
                                for i, q in parsed])
         if len(parsed) == 1:
             tiles, log_g = idx, logr  # a message's indices are unique (validated)
-        else:  # sum the log-ratios per tile; O(n) only as zeroed scratch, no arithmetic
+        else:  # mean log-ratio per tile; O(n) only as zeroed scratch, no arithmetic
             hit = np.zeros(self.grid.n, dtype=bool)
             hit[idx] = True
             tiles = np.flatnonzero(hit)
             log_g = np.bincount(idx, weights=logr, minlength=self.grid.n)[tiles]
+            log_g /= len(parsed)
         pu = p[tiles]
         rest = max(float(p.sum()) - float(pu.sum()), 0.0)  # mass of the unlisted tiles
         logu = np.log(pu) + log_g

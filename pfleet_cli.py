@@ -11,7 +11,7 @@ import sys
 
 #: subcommand -> (module implementing it, one-line description)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("agent.estimators.bench", "benchmark the estimators (ns/particle, ms/Bayes step)"),
+    "bench": ("sim.bench", "benchmarks: estimators (default), mesh latency, fleet scale curve"),
     "vehicle-sim": ("sim.vehicle_sim", "one simulated USV speaking MAVLink 2 (ArduPilot Rover)"),
     "agent": ("agent.main", "run an agent or target vehicle process on the Zenoh mesh"),
     "base": ("basestation.main", "run the base station: mission control, live view, recording"),

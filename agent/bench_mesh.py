@@ -1,31 +1,40 @@
-"""Benchmark: consensus message latency over Zenoh on loopback, and message sizes.
+"""``pfleet bench mesh [--n 300] [--json]``: consensus latency over Zenoh on loopback.
 
-``python -m agent.bench_mesh [--n 300]`` opens two Zenoh peer sessions in this
-process, linked by ``tcp/127.0.0.1`` on a free port (multicast scouting off), and
-measures one message at a time (ping style: the next one is sent after the previous
-one was handled, so queueing never inflates the figures):
+Two Zenoh peer sessions in this process, linked by ``tcp/127.0.0.1`` on a free port
+(multicast scouting off). Messages go one at a time (ping style: the next is sent after
+the previous one was handled, 2 ms apart, so queueing never inflates the figures), and
+each consensus message is measured **interleaved** with a bare one, so both see the
+same machine load:
 
-* **bare**: ``publisher.put(bytes)`` -> subscriber callback sets an event, with a
-  payload of the same size as the PF-100 subset message;
-* **end to end**, per message kind: ``consensus_payload()`` + build message + encode
-  + publish -> callback (decode, validate, key check, enqueue: ``protocol.mesh``) ->
-  main thread takes it off the inbox -> ``apply_consensus`` on the receiving filter.
-  Kinds: PF subset of 100 and of 1,000 particles (M = 2,000 / 5,000), and a Bayes tile
-  message (the filter after 20 bearing updates, sparsified as the estimator sends it).
+* **bare**: ``publisher.put(bytes)`` -> subscriber callback, a payload of the PF-100
+  message's size;
+* **end to end** (e2e), per kind: ``consensus_payload()`` + message + encode + publish
+  -> callback (decode, validate, key check, enqueue: ``protocol.mesh``) -> the agent
+  loop's hand-off (``Inbox.wait`` wakes on arrival, ``Inbox.drain``: the calls
+  ``agent/node.py`` makes) -> ``apply_consensus`` on the receiving filter;
+* **transport** = e2e minus apply, per message, split into the payload draw
+  (``consensus_payload()``), message + encode, put, put -> enqueued (Zenoh + decode +
+  validation), enqueued -> loop (the hand-off); **wire** = transport minus the payload
+  draw (the estimator's own work, like apply).
 
-It prints median / p90 / p99 / max in microseconds, and the encoded sizes of the
-messages (and of a Bayes message from the uniform prior, which lists every tile).
-No assertions: figures depend on the machine.
+Kinds: PF subset of 100 and of 1,000 particles (M = 2,000 / 5,000) and a Bayes tile
+message (the filter after 20 bearing updates, sparsified as the estimator sends it).
+Prints median / p90 / p99 / max in microseconds and the encoded sizes; ``--json`` the
+same as one JSON object (``bare_median_us``, ``pf100_transport_median_us``, ...).
+Goal (issue 15): PF-100 transport <= 1.5 x bare. No assertions: figures depend on the
+machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import socket
 import threading
 import time
 from collections.abc import Callable
 from importlib import metadata
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -67,52 +76,81 @@ def _tile_message(est, sender: str, key: str, t: float) -> Message:
     return gossip_message(est, sender, key, t, est.consensus_payload())
 
 
-def bench_bare(pub: zenoh.Session, sub: zenoh.Session, size: int, n: int) -> list[int]:
-    """Latency of ``put(bytes)`` -> subscriber callback, one message at a time."""
-    key = "bench/bare"
-    got = threading.Event()
-    t_recv = [0]
+class _Bare:
+    """A bare ``put -> callback`` ping on its own key (the reference figure)."""
 
-    def cb(_sample: zenoh.Sample) -> None:
-        t_recv[0] = time.perf_counter_ns()
-        got.set()
+    def __init__(self, pub: zenoh.Session, sub: zenoh.Session, size: int) -> None:
+        self._got = threading.Event()
+        self._t = [0]
 
-    s = sub.declare_subscriber(key, cb)
-    p = pub.declare_publisher(key)
-    time.sleep(0.3)  # let the subscription propagate
-    payload = bytes(size)
-    out = []
-    for _ in range(n + 10):
-        got.clear()
-        t0 = time.perf_counter_ns()
-        p.put(payload)
-        if not got.wait(2.0):
+        def cb(_sample: zenoh.Sample) -> None:
+            self._t[0] = time.time_ns()
+            self._got.set()
+
+        self._sub = sub.declare_subscriber("bench/bare", cb)
+        self._pub = pub.declare_publisher("bench/bare")
+        self._payload = bytes(size)
+
+    def ping(self) -> int:
+        self._got.clear()
+        t0 = time.time_ns()
+        self._pub.put(self._payload)
+        if not self._got.wait(2.0):
             raise RuntimeError("bare message lost")
-        out.append(t_recv[0] - t0)
-        time.sleep(0.002)
-    p.undeclare()
-    s.undeclare()
-    return out[10:]
+        return self._t[0] - t0
+
+    def close(self) -> None:
+        self._pub.undeclare()
+        self._sub.undeclare()
 
 
-def bench_e2e(a: Mesh, b: Mesh, key: str, make: Callable[[int], Message], apply: Callable,
-              n: int) -> list[int]:
-    """Latency of make+encode+publish -> decode+enqueue -> inbox -> apply."""
+SPLIT = ("payload", "message_encode", "put", "put_to_enqueued", "enqueued_to_loop")
+
+
+def bench_interleaved(a: Mesh, b: Mesh, bare: _Bare, key: str, draw: Callable[[], Any],
+                      message: Callable[[int, Any], Message], apply: Callable,
+                      n: int) -> dict[str, list[int]]:
+    """``n`` e2e messages on ``key``, each right after a bare ping; ns per stage.
+
+    ``draw()`` is the sender's ``consensus_payload()``, ``message(i, payload)`` the wire
+    message, ``apply(message)`` the receiver's ``apply_consensus``."""
     inbox = Inbox()
     b.subscribe(key, inbox)
     pub = a.publisher(key)
-    time.sleep(0.3)
-    out = []
+    time.sleep(0.3)  # let the subscription propagate
+    out: dict[str, list[int]] = {
+        k: [] for k in ("bare", "e2e", "apply", "transport", "wire", *SPLIT)}
     for i in range(n + 10):
-        t0 = time.perf_counter_ns()
-        pub.put(encode(make(i)))
-        item = inbox.get(timeout=2.0)
-        if item is None or item.message is None:
-            raise RuntimeError(f"message {i} lost or rejected: {inbox.last_error}")
-        apply(item.message)
-        out.append(time.perf_counter_ns() - t0)
+        t_bare = bare.ping()
         time.sleep(0.002)
-    return out[10:]
+        t0 = time.time_ns()
+        payload = draw()
+        t05 = time.time_ns()
+        data = encode(message(i, payload))
+        t1 = time.time_ns()
+        pub.put(data)
+        t2 = time.time_ns()
+        items: list = []
+        while not items:  # the agent loop: wake on arrival, take what is queued
+            if not inbox.wait(2.0):
+                raise RuntimeError(f"message {i} lost: {inbox.last_error}")
+            items = inbox.drain()
+        t3 = time.time_ns()
+        item = items[0]
+        if item.message is None:
+            raise RuntimeError(f"message {i} rejected: {item.error}")
+        apply(item.message)
+        t4 = time.time_ns()
+        time.sleep(0.002)
+        if i < 10:
+            continue  # warm-up
+        for k, v in (("bare", t_bare), ("e2e", t4 - t0), ("apply", t4 - t3),
+                     ("transport", t3 - t0), ("wire", t3 - t05), ("payload", t05 - t0),
+                     ("message_encode", t1 - t05), ("put", t2 - t1),
+                     ("put_to_enqueued", item.recv_time_ns - t2),
+                     ("enqueued_to_loop", t3 - item.recv_time_ns)):
+            out[k].append(v)
+    return out
 
 
 def _timed(fn: Callable[[], object], n: int) -> list[int]:
@@ -147,11 +185,15 @@ def _stages(subset, tile_message, bayes_a, bayes_b, pf_b, n: int) -> dict[str, l
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agent.bench_mesh", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=300, help="messages per measurement")
-    args = ap.parse_args(argv)
+def _median_us(ns: list[int]) -> float:
+    return float(np.median(np.asarray(ns, dtype=float))) / 1e3
+
+
+GOAL_TRANSPORT_OVER_BARE = 1.5
+
+
+def run(n: int = 300) -> dict:
+    """Every figure of the benchmark as one dict (what ``--json`` prints)."""
     rng = np.random.default_rng(1)
     port = _free_port()
     keys = Keys("bench")
@@ -174,37 +216,88 @@ def main(argv: list[str] | None = None) -> int:
         return lambda i: gossip_message(est, "a1", f"pf{m_j}", float(i), est.consensus_payload())
 
     sizes = {
-        "PF subset, 100 particles": len(encode(subset(100)(0))),
-        "PF subset, 1,000 particles": len(encode(subset(1000)(0))),
-        "Bayes tiles, after 20 bearings": len(encode(_tile_message(bayes_a, "a1", "bayes", 0))),
-        "Bayes tiles, uniform prior": len(encode(uniform)),
+        "pf_subset_100": len(encode(subset(100)(0))),
+        "pf_subset_1000": len(encode(subset(1000)(0))),
+        "bayes_tiles_after_20_bearings": len(encode(_tile_message(bayes_a, "a1", "bayes", 0))),
+        "bayes_tiles_uniform_prior": len(encode(uniform)),
     }
-    n_tiles = bayes_a.grid.n
+    kinds: dict[str, dict[str, list[int]]] = {}
     with Mesh(spec_a, keys) as a, Mesh(spec_b, keys) as b:
-        results = {"bare put -> callback (PF-100 size)":
-                   bench_bare(a.session, b.session, sizes["PF subset, 100 particles"], args.n)}
+        bare = _Bare(a.session, b.session, sizes["pf_subset_100"])
+        time.sleep(0.3)
         for m_j in (100, 1000):
             est_b = pf_b[m_j]
-            results[f"e2e PF subset {m_j}"] = bench_e2e(
-                a, b, keys.particles("a1", f"pf{m_j}"), subset(m_j),
-                lambda m, e=est_b: e.apply_consensus(m.sender, consensus_payload(m)),
-                args.n)
-        results["e2e Bayes tiles"] = bench_e2e(
-            a, b, keys.tiles("a1", "bayes"), lambda i: _tile_message(bayes_a, "a1", "bayes", i),
-            lambda m: bayes_b.apply_consensus(m.sender, consensus_payload(m)),
-            max(20, args.n // 10))
-    stages = _stages(subset, _tile_message, bayes_a, bayes_b, pf_b, args.n)
-    print(f"eclipse-zenoh {metadata.version('eclipse-zenoh')} loopback tcp/127.0.0.1, "
-          f"{args.n} messages each, one at a time")
-    for name, ns in results.items():
-        print(f"  {name:<38} {_stats(ns)}")
-    print("In-process stages (same messages, no network):")
-    for name, ns in stages.items():
-        print(f"  {name:<38} {_stats(ns)}")
-    print(f"Encoded sizes (msgpack, float32 arrays; Bayes grid {n_tiles} tiles of 1 m over "
-          f"{AREA.xmax - AREA.xmin:.0f} m x {AREA.ymax - AREA.ymin:.0f} m):")
-    for name, size in sizes.items():
-        print(f"  {name:<38} {size:>9,} B")
+            est_a = pf_a[m_j]
+            kinds[f"pf{m_j}"] = bench_interleaved(
+                a, b, bare, keys.particles("a1", f"pf{m_j}"), est_a.consensus_payload,
+                lambda i, p, e=est_a, k=f"pf{m_j}": gossip_message(e, "a1", k, float(i), p),
+                lambda m, e=est_b: e.apply_consensus(m.sender, consensus_payload(m)), n)
+        kinds["bayes"] = bench_interleaved(
+            a, b, bare, keys.tiles("a1", "bayes"), bayes_a.consensus_payload,
+            lambda i, p: gossip_message(bayes_a, "a1", "bayes", float(i), p),
+            lambda m: bayes_b.apply_consensus(m.sender, consensus_payload(m)), max(20, n // 10))
+        bare.close()
+    stages = _stages(subset, _tile_message, bayes_a, bayes_b, pf_b, n)
+    bare_all = [x for k in kinds.values() for x in k["bare"]]
+    out: dict = {
+        "zenoh": metadata.version("eclipse-zenoh"), "n": n, "link": "tcp/127.0.0.1",
+        "bare_median_us": _median_us(bare_all),
+        "goal_transport_over_bare": GOAL_TRANSPORT_OVER_BARE,
+    }
+    for name, f in kinds.items():
+        for k in ("e2e", "apply", "transport", "wire"):
+            out[f"{name}_{k}_median_us"] = _median_us(f[k])
+        out[f"{name}_bare_median_us"] = _median_us(f["bare"])
+        out[f"{name}_split_median_us"] = {k: _median_us(f[k]) for k in SPLIT}
+    out["pf100_transport_over_bare"] = (out["pf100_transport_median_us"]
+                                        / out["pf100_bare_median_us"])
+    out["pf100_wire_over_bare"] = out["pf100_wire_median_us"] / out["pf100_bare_median_us"]
+    out["goal_met"] = out["pf100_transport_over_bare"] <= GOAL_TRANSPORT_OVER_BARE
+    out["stages_median_us"] = {k: _median_us(v) for k, v in stages.items()}
+    out["sizes_bytes"] = sizes
+    out["bayes_tiles"] = int(bayes_a.grid.n)
+    out["_raw"] = kinds  # for the table; dropped from --json
+    return out
+
+
+def _print(r: dict) -> None:
+    raw = r["_raw"]
+    print(f"eclipse-zenoh {r['zenoh']} loopback {r['link']}, {r['n']} messages each, one at "
+          "a time, each e2e message right after a bare one")
+    print(f"  {'bare put -> callback (PF-100 size)':<40} "
+          f"{_stats([x for k in raw.values() for x in k['bare']])}")
+    for name, f in raw.items():
+        for k in ("e2e", "apply", "transport", "wire"):
+            print(f"  {name + ' ' + k:<40} {_stats(f[k])}")
+        split = ", ".join(f"{k} {v:.0f}" for k, v in r[f"{name}_split_median_us"].items())
+        print(f"  {'':<40} transport split (median us): {split}")
+    print(f"PF-100 wire (transport minus the payload draw) / bare: "
+          f"{r['pf100_wire_over_bare']:.2f}")
+    print(f"PF-100 transport / bare (same run): {r['pf100_transport_over_bare']:.2f} "
+          f"(goal <= {r['goal_transport_over_bare']}: {'met' if r['goal_met'] else 'NOT met'})")
+    print("In-process stages (same messages, no network, median us):")
+    for name, us in r["stages_median_us"].items():
+        print(f"  {name:<40} {us:9.1f}")
+    print(f"Encoded sizes (msgpack, float32 arrays; Bayes grid {r['bayes_tiles']} tiles of 1 m "
+          f"over {AREA.xmax - AREA.xmin:.0f} m x {AREA.ymax - AREA.ymin:.0f} m):")
+    for name, size in r["sizes_bytes"].items():
+        print(f"  {name:<40} {size:>9,} B")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="pfleet bench mesh", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=300, help="messages per measurement (>= 1)")
+    ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = ap.parse_args(argv)
+    if args.n < 1:
+        ap.error("--n must be >= 1")
+    r = run(args.n)
+    if args.json:
+        r.pop("_raw")
+        print(json.dumps(r, indent=2))
+    else:
+        _print(r)
     return 0
 
 

@@ -1,20 +1,26 @@
-"""Fleet benchmark: CPU share, resident memory and step-deadline misses per process.
+"""``pfleet bench fleet``: the scale curve of a loopback fleet (CPU, memory, overruns).
 
-``python -m sim.bench_fleet [--agents 2,4,6] [--duration 40] [--warmup 12] [--out DIR]``
+``pfleet bench fleet [--agents 2,4,8,12,16] [--duration 40] [--warmup auto] [--out DIR]
+[--json] [--figure PNG]``
 
 For each K it runs ``pfleet loopback --mission 1 --agents K`` (default rates and the
-mission's 2,000 particles per particle filter), and while it runs
-samples every process of the fleet from ``/proc``:
+mission's 2,000 particles per particle filter, no dropout), and while it runs samples
+every process of the fleet from ``/proc``:
 
 * CPU share: ``(utime + stime)`` from ``/proc/<pid>/stat`` over a measurement window
-  that starts ``--warmup`` s after launch (start-up excluded), as % of one core;
+  that starts ``--warmup`` s after launch (start-up excluded; ``auto`` = 8 + 0.75 K s),
+  as % of one core, per process and per process kind (agent, base, target,
+  vehicle-sim: mean per process and total);
 * resident memory: ``VmRSS`` from ``/proc/<pid>/status`` at the end of the window;
-* step-deadline misses: the agents' ``step_overruns`` (a 10 Hz step that started more
-  than one period late, agent/node.py) and step count from their last Health message in
-  their logs, over the whole run.
+* step overruns: the agents' ``step_overruns`` (a 10 Hz step that started more than
+  one period late, agent/node.py) and step counts from their last Health message;
+* consensus messages per second per agent: the Health counters ``consensus_in.*``
+  (messages accepted for the filters) over the agent's stepping time;
+* RMSE per filter (worst agent) from the run's summary.
 
-Prints a markdown table per K and writes ``OUT/bench_fleet.json``. Numbers depend on
-what else the machine runs; nothing here asserts on them.
+Prints a markdown table per K and the curve; writes ``OUT/bench_fleet.json`` (also to
+stdout with ``--json``) and, with ``--figure``, a PNG of the curve. Numbers depend on
+what else the machine runs (the load average is recorded); nothing asserts on them.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -33,6 +40,7 @@ from protocol import Health
 from protocol.log import read_log
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+STEP_HZ = 10.0  # the missions' step rate (steps / STEP_HZ = seconds an agent stepped)
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -76,6 +84,8 @@ def _last_health(path: Path, vid: str) -> Health | None:
 def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
     """One fleet of ``k`` agents; per-process figures."""
     run = out / f"k{k}"
+    if (run / "fleet.json").exists():  # a previous run's pids must not be sampled
+        shutil.rmtree(run)
     cmd = [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", "1", "--agents", str(k),
            "--duration", str(duration), "--run-dir", str(run), "--view", "none",
            "--dropout-schedule", "none"]
@@ -92,6 +102,7 @@ def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
     time.sleep(window)
     t_b = time.time()
     b = {n: cpu_ticks(pid) for n, (pid, _) in pids.items()}
+    load = os.getloadavg()[0]
     rss = {n: rss_kib(pid) for n, (pid, _) in pids.items()}
     try:
         stdout, stderr = proc.communicate(timeout=duration + 60)
@@ -113,14 +124,123 @@ def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
             "rss_mib": None if rss.get(n) is None else rss[n] / 1024.0,
             "step_overruns": h.step_overruns if h else None,
             "steps": h.counters.get("steps") if h else None,
+            "consensus_in": sum(v for c, v in h.counters.items()
+                                if c.startswith("consensus_in.")) if h else None,
         })
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() \
         else {}
     return {"k": k, "processes_expected": n_expected, "processes": len(pids),
-            "window_s": t_b - t_a, "exit": proc.returncode, "particles": summary.get("particles"),
+            "window_s": t_b - t_a, "exit": proc.returncode, "load_avg": load,
+            "particles": summary.get("particles"),
             "rows": rows, "rmse": {f"{r['agent']}/{r['filter']}": r["rmse"]
                                    for r in summary.get("rows", [])},
             "stderr_tail": stderr.splitlines()[-5:]}
+
+
+KINDS = ("agent", "base", "target", "vehicle-sim")
+
+
+def aggregate(res: dict[str, Any]) -> dict[str, Any]:
+    """One K's curve point: per process kind CPU % (mean per process, total) and RSS,
+    overruns, consensus messages/s per agent, worst RMSE per filter."""
+    kinds: dict[str, Any] = {}
+    for kind in KINDS:
+        rows = [r for r in res["rows"] if r["kind"] == kind]
+        cpu = [r["cpu_pct"] for r in rows if r["cpu_pct"] is not None]
+        rss = [r["rss_mib"] for r in rows if r["rss_mib"] is not None]
+        kinds[kind] = {
+            "processes": len(rows),
+            "cpu_pct_mean": sum(cpu) / len(cpu) if cpu else None,
+            "cpu_pct_total": sum(cpu) if cpu else None,
+            "rss_mib_mean": sum(rss) / len(rss) if rss else None,
+            "rss_mib_total": sum(rss) if rss else None,
+        }
+    agents = [r for r in res["rows"] if r["kind"] == "agent" and r["steps"]]
+    steps = sum(r["steps"] for r in agents)
+    overruns = sum(r["step_overruns"] or 0 for r in agents)
+    rates = [r["consensus_in"] / (r["steps"] / STEP_HZ) for r in agents if r["steps"]]
+    worst: dict[str, float] = {}
+    for key, v in res["rmse"].items():
+        f = key.split("/", 1)[1]
+        if v is not None:
+            worst[f] = max(worst.get(f, 0.0), v)
+    return {
+        "k": res["k"], "kinds": kinds,
+        "cpu_pct_total": sum(r["cpu_pct"] or 0.0 for r in res["rows"]),
+        "rss_mib_total": sum(r["rss_mib"] or 0.0 for r in res["rows"]),
+        "steps": steps, "step_overruns": overruns,
+        "overrun_pct": 100.0 * overruns / steps if steps else None,
+        "consensus_in_per_s_per_agent": sum(rates) / len(rates) if rates else None,
+        "rmse_worst": worst, "processes": res["processes"],
+        "processes_expected": res["processes_expected"], "exit": res["exit"],
+        "load_avg": res.get("load_avg"),
+    }
+
+
+def curve_table(points: list[dict[str, Any]]) -> str:
+    """The scale curve as one markdown table."""
+    def f(x: float | None, fmt: str = "{:.1f}") -> str:
+        return "-" if x is None else fmt.format(x)
+
+    lines = ["| K | agent CPU % (each) | base CPU % | sims CPU % (total) | fleet CPU % | "
+             "fleet RSS MiB | agent RSS MiB (each) | overruns / steps | consensus in /s "
+             "per agent | worst RMSE pf / pf-spread / bayes m | load avg |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in points:
+        k = p["kinds"]
+        rm = p["rmse_worst"]
+        lines.append(
+            f"| {p['k']} | {f(k['agent']['cpu_pct_mean'])} | {f(k['base']['cpu_pct_mean'])} | "
+            f"{f(k['vehicle-sim']['cpu_pct_total'])} | {f(p['cpu_pct_total'])} | "
+            f"{f(p['rss_mib_total'], '{:.0f}')} | {f(k['agent']['rss_mib_mean'], '{:.0f}')} | "
+            f"{p['step_overruns']} / {p['steps']} | "
+            f"{f(p['consensus_in_per_s_per_agent'])} | "
+            f"{' / '.join(f(rm.get(x), '{:.2f}') for x in ('pf', 'pf-spread', 'bayes'))} | "
+            f"{f(p['load_avg'], '{:.1f}')} |")
+    return "\n".join(lines)
+
+
+def figure(points: list[dict[str, Any]], path: Path) -> None:
+    """CPU per process kind, memory, overruns and consensus rate against K."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ks = [p["k"] for p in points]
+
+    def series(fn):
+        return [fn(p) if fn(p) is not None else float("nan") for p in points]
+
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    ax[0].plot(ks, series(lambda p: p["cpu_pct_total"]), "o-", label="whole fleet")
+    ax[0].plot(ks, series(lambda p: p["kinds"]["agent"]["cpu_pct_total"]), "s-",
+               label="agents (all)")
+    ax[0].plot(ks, series(lambda p: p["kinds"]["vehicle-sim"]["cpu_pct_total"]), "^-",
+               label="vehicle sims (all)")
+    ax[0].plot(ks, series(lambda p: p["kinds"]["agent"]["cpu_pct_mean"]), "d--",
+               label="one agent")
+    ax[0].plot(ks, series(lambda p: p["kinds"]["base"]["cpu_pct_mean"]), "x--",
+               label="base station")
+    ax[0].axhline(100 * (os.cpu_count() or 1), color="grey", lw=0.8, ls=":")
+    ax[0].set(xlabel="agents K", ylabel="CPU % of one core", title="CPU")
+    ax[0].legend(fontsize=7)
+    ax[1].plot(ks, series(lambda p: p["rss_mib_total"]), "o-", label="whole fleet")
+    ax[1].plot(ks, series(lambda p: p["kinds"]["agent"]["rss_mib_total"]), "s-",
+               label="agents (all)")
+    ax[1].set(xlabel="agents K", ylabel="RSS MiB", title="memory")
+    ax[1].legend(fontsize=7)
+    ax[2].plot(ks, series(lambda p: p["consensus_in_per_s_per_agent"]), "o-",
+               label="consensus msgs in /s per agent")
+    ax[2].plot(ks, series(lambda p: p["overrun_pct"]), "s-", label="step overruns %")
+    ax[2].set(xlabel="agents K", title="consensus rate, overruns")
+    ax[2].legend(fontsize=7)
+    fig.suptitle("pfleet loopback, mission 1, 10 Hz, 3 filters x 2,000 particles per agent "
+                 f"({os.cpu_count()} cores)", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def markdown(res: dict[str, Any]) -> str:
@@ -142,22 +262,56 @@ def markdown(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _warmup(arg: str, k: int) -> float:
+    return 8.0 + 0.75 * k if arg == "auto" else float(arg)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sim.bench_fleet", description=__doc__)
-    p.add_argument("--agents", default="2,4,6", help="comma-separated K values")
+    p = argparse.ArgumentParser(prog="pfleet bench fleet", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--agents", default="2,4,8,12,16", help="comma-separated K values (1-16)")
     p.add_argument("--duration", type=float, default=40.0, help="loopback duration per K (s)")
-    p.add_argument("--warmup", type=float, default=12.0, help="s after launch before sampling")
+    p.add_argument("--warmup", default="auto",
+                   help="s after launch before sampling (auto: 8 + 0.75 K)")
     p.add_argument("--out", default="runs/bench_fleet", help="output directory")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--figure", default=None, metavar="PNG", help="draw the curve to PNG")
     args = p.parse_args(argv)
+    try:
+        ks = [int(x) for x in args.agents.split(",")]
+        _warmup(args.warmup, 1)
+    except ValueError:
+        p.error("--agents: comma-separated integers; --warmup: seconds or auto")
+    if not all(1 <= k <= 16 for k in ks):
+        p.error("--agents: every K must be 1 to 16")
+    if args.duration < 10:
+        p.error("--duration must be >= 10 s")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = []
-    for k in (int(x) for x in args.agents.split(",")):
-        res = bench(k, args.duration, args.warmup, out)
-        results.append(res)
-        print(markdown(res), "\n", flush=True)
-    (out / "bench_fleet.json").write_text(json.dumps(results, indent=2))
-    return 0
+    results, points = [], []
+    try:
+        for k in ks:
+            print(f"pfleet bench fleet: K = {k} ...", file=sys.stderr, flush=True)
+            res = bench(k, args.duration, _warmup(args.warmup, k), out)
+            results.append(res)
+            points.append(aggregate(res))
+            if not args.json:
+                print(markdown(res), "\n", flush=True)
+    except KeyboardInterrupt:
+        print("pfleet bench fleet: interrupted; writing what was measured", file=sys.stderr)
+        code = 130
+    else:
+        code = 0
+    doc = {"machine": {"cpus": os.cpu_count()}, "mission": "mission1", "points": points,
+           "runs": results}
+    (out / "bench_fleet.json").write_text(json.dumps(doc, indent=2))
+    if args.figure and points:
+        figure(points, Path(args.figure))
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    elif points:
+        print(curve_table(points))
+    return code
 
 
 if __name__ == "__main__":

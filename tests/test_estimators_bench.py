@@ -2,7 +2,7 @@
 
 import json
 
-from agent.estimators import bench
+from agent import bench_estimators as bench
 from sim import demo
 
 

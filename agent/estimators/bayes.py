@@ -76,13 +76,13 @@ class HexBayesFilter:
         self.sparsify_rel, self.floor = float(sparsify_rel), float(floor)
         self._log_floor = float(np.log(floor))
         self._p = np.full(self.grid.shape, 1.0 / self.grid.n)
-        # moment basis (1, x, y, xx, xy, yy) of the tile centres about their mean:
-        # moments of any distribution are one (6, n) @ (n,) product, a sparse message's
-        # only touch its listed tiles (plus the basis' precomputed row sums)
+        # moment basis (1, x, y, xx, xy, yy) of the tile centres about their mean, one
+        # row per tile: moments of any distribution are one (n,) @ (n, 6) product, a
+        # sparse message's only touch its listed rows (plus the precomputed column sums)
         self._c0 = self.grid.centres.mean(axis=0)
         x, y = (self.grid.centres - self._c0).T
-        self._basis = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y])
-        self._basis_sum = self._basis.sum(axis=1)
+        self._basis = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+        self._basis_sum = self._basis.sum(axis=0)
         self._channels: dict[str, np.ndarray] = {}  # sender -> shared distribution (nr, nc)
         self._last_sent: np.ndarray | None = None
         self._lambda_max: float | None = None
@@ -103,7 +103,7 @@ class HexBayesFilter:
 
     def _moments(self, p_flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and covariance of a tile distribution (one pass over the grid)."""
-        return self._from_sums(self._basis @ p_flat)
+        return self._from_sums(p_flat @ self._basis)
 
     def _set_from_log(self, logp: np.ndarray) -> None:
         w, _ = normalise_log_weights(logp.ravel())
@@ -203,8 +203,7 @@ class HexBayesFilter:
                                                                            np.ndarray]:
         """Mean and covariance of the densified message in O(K) (no dense grid)."""
         fill = self._fill(idx, probs)
-        bk = self._basis[:, idx]
-        v = bk @ (np.maximum(probs, self.floor) - fill) + fill * self._basis_sum
+        v = (np.maximum(probs, self.floor) - fill) @ self._basis[idx] + fill * self._basis_sum
         return self._from_sums(v)
 
     def apply_consensus_batch(self, messages) -> list[EstimatorInputError | None]:

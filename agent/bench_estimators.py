@@ -128,16 +128,18 @@ def bench_fusion(repeats: int, seed: int) -> dict[str, dict[str, dict[str, float
     """Fusing the n messages of one step, PF and Bayes (300 m grid), ms."""
     rng = np.random.default_rng(seed)
     area = Area(-150.0, -50.0, 150.0, 250.0)
-    agents = [np.array([-150.0 + 300.0 * k / 15, 0.0]) for k in range(16)]
+    # 6 filters along a 300 m baseline; senders 2..16 cycle through the last 5 of them
+    # (the cost of a message depends on its size, not on who sent it)
+    agents = [np.array([-150.0 + 60.0 * k, 0.0]) for k in range(6)]
     target = np.array([10.0, 60.0])
     res: dict[str, dict[str, dict[str, float]]] = {"pf": {}, "bayes": {}}
     for kind in ("pf", "bayes"):
-        fs = [make_estimator(kind, {}, area, np.random.default_rng(seed + k)) for k in range(16)]
-        for _ in range(20):
+        fs = [make_estimator(kind, {}, area, np.random.default_rng(seed + k)) for k in range(6)]
+        for _ in range(10):
             for f, a in zip(fs, agents, strict=True):
                 f.predict(a)
                 f.update_bearing(a, bearing(a, target) + rng.normal(0.0, np.radians(2.0)))
-        msgs = [(f"a{k}", f.consensus_payload()) for k, f in enumerate(fs[1:], 2)]
+        msgs = [(f"a{k}", fs[1 + k % 5].consensus_payload()) for k in range(2, 17)]
         base = fs[0]
         for n in FUSION_N:
             res[kind][str(n)] = _fusion_ms(lambda b=base: copy.deepcopy(b), msgs[:n], repeats)

@@ -1,9 +1,14 @@
-"""Smoke tests: `pfleet bench --json` and the synthetic demo run and report sane figures."""
+"""Smoke tests: `pfleet bench estimators|mesh|fleet` and the synthetic demo run and
+report sane figures (no figure is asserted against a speed goal)."""
 
 import json
 
+import pytest
+
 from agent import bench_estimators as bench
-from sim import demo
+from agent import bench_mesh
+from sim import bench as bench_cli
+from sim import bench_fleet, demo
 
 
 def test_bench_json(capsys):
@@ -14,6 +19,69 @@ def test_bench_json(capsys):
     assert all(v > 0 for v in row.values())
     assert r["bayes"]["200m"]["tiles"] == 135 * 117
     assert r["bayes"]["200m"]["message_bytes_dense"] == 8 * 135 * 117
+    for kind in ("pf", "bayes"):
+        assert set(r["fusion_ms"][kind]) == {"1", "3", "15"}
+        assert all(v["one_pass"] > 0 and v["one_by_one"] > 0
+                   for v in r["fusion_ms"][kind].values())
+
+
+def test_bench_dispatch(capsys, monkeypatch):
+    """`pfleet bench --json` is still the estimators'; an unknown kind is exit 2."""
+    seen = []
+    monkeypatch.setattr(bench, "main", lambda argv: seen.append(argv) or 0)
+    assert bench_cli.main(["--json", "--sizes", "1000"]) == 0
+    assert bench_cli.main(["estimators", "--json"]) == 0
+    assert seen == [["--json", "--sizes", "1000"], ["--json"]]
+    assert bench_cli.main(["bogus"]) == 2
+    assert "unknown benchmark" in capsys.readouterr().err
+    assert bench_cli.main(["--help"]) == 0
+    assert "fleet" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        bench_cli.main(["fleet", "--agents", "2,17"])
+    assert e.value.code == 2
+
+
+def test_bench_mesh_json_over_real_zenoh(capsys):
+    """Two real Zenoh sessions on 127.0.0.1, a few messages: the keys the docs cite."""
+    assert bench_cli.main(["mesh", "--n", "3", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    for key in ("bare_median_us", "pf100_transport_median_us", "pf100_apply_median_us",
+                "pf100_e2e_median_us", "pf100_wire_median_us", "bayes_transport_median_us"):
+        assert r[key] > 0
+    split = r["pf100_split_median_us"]
+    assert set(split) == set(bench_mesh.SPLIT)
+    assert r["pf100_e2e_median_us"] >= r["pf100_apply_median_us"]
+    assert r["sizes_bytes"]["pf_subset_100"] < r["sizes_bytes"]["pf_subset_1000"]
+
+
+def _fake_run(k: int) -> dict:
+    rows = [{"process": f"a{i}", "kind": "agent", "pid": i, "cpu_pct": 5.0 + i,
+             "rss_mib": 100.0, "step_overruns": i % 2, "steps": 300, "consensus_in": 30 * k}
+            for i in range(k)]
+    rows += [{"process": "base", "kind": "base", "pid": 99, "cpu_pct": 4.0, "rss_mib": 80.0,
+              "step_overruns": None, "steps": None, "consensus_in": None},
+             {"process": "sim-a0", "kind": "vehicle-sim", "pid": 98, "cpu_pct": None,
+              "rss_mib": None, "step_overruns": None, "steps": None, "consensus_in": None}]
+    return {"k": k, "rows": rows, "processes": k + 2, "processes_expected": 2 * k + 3,
+            "exit": 0, "load_avg": 1.5,
+            "rmse": {"a0/pf": 1.0, "a1/pf": 2.5, "a0/bayes": 3.0, "a1/bayes": None}}
+
+
+def test_bench_fleet_curve_from_runs(tmp_path):
+    """The per-kind aggregation, the curve table and the figure (pure, no fleet)."""
+    p = bench_fleet.aggregate(_fake_run(2))
+    assert p["kinds"]["agent"]["cpu_pct_mean"] == 5.5
+    assert p["kinds"]["agent"]["cpu_pct_total"] == 11.0
+    assert p["kinds"]["vehicle-sim"]["cpu_pct_mean"] is None
+    assert p["cpu_pct_total"] == 15.0 and p["rss_mib_total"] == 280.0
+    assert p["step_overruns"] == 1 and p["steps"] == 600
+    assert p["consensus_in_per_s_per_agent"] == 60 / 30.0  # 300 steps = 30 s at 10 Hz
+    assert p["rmse_worst"] == {"pf": 2.5, "bayes": 3.0}
+    points = [p, bench_fleet.aggregate(_fake_run(4))]
+    table = bench_fleet.curve_table(points)
+    assert table.count("\n") == 3 and "| 4 |" in table
+    bench_fleet.figure(points, tmp_path / "f.png")
+    assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_demo_short():

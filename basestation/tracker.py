@@ -212,6 +212,7 @@ class CommandTracker:
         self.version = max(1, int(t0)) if version is None else version
         self.document = to_document(mission)
         self.progress = {v.id: VehicleProgress(plan_commands(v)) for v in mission.vehicles}
+        self._nominal: dict[tuple[str, int], float | None] = {}  # (vehicle, command index)
         self.alive: dict[str, bool] = {}
         self.refusals: dict[str, str] = {}  # vehicle -> last refusal of its current command
         self._seq = itertools.count(1)
@@ -344,7 +345,11 @@ class CommandTracker:
             if p.started is None or p.index >= len(p.commands) - 1:
                 continue
             cmd = p.commands[p.index]
-            nominal = expected_duration(cmd, command_start(p.commands, p.index, v.start))
+            key = (v.id, p.index)
+            if key not in self._nominal:  # constant per command: a long plan is walked once
+                self._nominal[key] = expected_duration(
+                    cmd, command_start(p.commands, p.index, v.start))
+            nominal = self._nominal[key]
             if is_complete(cmd, now - p.started, p.position, nominal):
                 self._start_command(v.id, p.index + 1)
         return self.outbox.due(now)

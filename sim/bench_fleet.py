@@ -15,7 +15,7 @@ every process of the fleet from ``/proc``:
 * step overruns: the agents' ``step_overruns`` (a 10 Hz step that started more than
   one period late, agent/node.py) and step counts from their last Health message;
 * consensus messages per second per agent: the Health counters ``consensus_in.*``
-  (messages accepted for the filters) over the agent's stepping time;
+  (messages accepted for the filters) over the window, wall clock;
 * RMSE per filter (worst agent) from the run's summary.
 
 Prints a markdown table per K and the curve; writes ``OUT/bench_fleet.json`` (also to
@@ -40,7 +40,6 @@ from protocol import Health
 from protocol.log import read_log
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-STEP_HZ = 10.0  # the missions' step rate (steps / STEP_HZ = seconds an agent stepped)
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -72,13 +71,26 @@ def _pids(run: Path) -> dict[str, tuple[int, str]]:
     return {n: (p["pid"], p["kind"]) for n, p in info["processes"].items() if p.get("pid")}
 
 
-def _last_health(path: Path, vid: str) -> Health | None:
-    last = None
-    if path.is_file():
-        for r in read_log(path):
-            if isinstance(r.message, Health) and r.message.process == vid:
-                last = r.message
-    return last
+def _healths(path: Path, vid: str) -> list[Health]:
+    """Every Health message ``vid`` recorded, in order."""
+    if not path.is_file():
+        return []
+    return [r.message for r in read_log(path)
+            if isinstance(r.message, Health) and r.message.process == vid]
+
+
+def _consensus_in(h: Health) -> int:
+    return sum(v for c, v in h.counters.items() if c.startswith("consensus_in."))
+
+
+def consensus_rate(healths: list[Health], since: float) -> float | None:
+    """Consensus messages accepted per second (wall clock) between the first Health at or
+    after ``since`` (Unix s) and the last one."""
+    window = [h for h in healths if h.time >= since]
+    if len(window) < 2 or window[-1].time <= window[0].time:
+        return None
+    return (_consensus_in(window[-1]) - _consensus_in(window[0])) / (
+        window[-1].time - window[0].time)
 
 
 def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
@@ -118,14 +130,14 @@ def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
         share = None
         if a.get(n) is not None and b.get(n) is not None:
             share = 100.0 * (b[n] - a[n]) / CLK_TCK / (t_b - t_a)
-        h = _last_health(run / f"{n}.mcap", n) if kind == "agent" else None
+        hs = _healths(run / f"{n}.mcap", n) if kind == "agent" else []
+        h = hs[-1] if hs else None
         rows.append({
             "process": n, "kind": kind, "pid": pid, "cpu_pct": share,
             "rss_mib": None if rss.get(n) is None else rss[n] / 1024.0,
             "step_overruns": h.step_overruns if h else None,
             "steps": h.counters.get("steps") if h else None,
-            "consensus_in": sum(v for c, v in h.counters.items()
-                                if c.startswith("consensus_in.")) if h else None,
+            "consensus_in_per_s": consensus_rate(hs, t_a) if hs else None,
         })
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() \
         else {}
@@ -158,7 +170,7 @@ def aggregate(res: dict[str, Any]) -> dict[str, Any]:
     agents = [r for r in res["rows"] if r["kind"] == "agent" and r["steps"]]
     steps = sum(r["steps"] for r in agents)
     overruns = sum(r["step_overruns"] or 0 for r in agents)
-    rates = [r["consensus_in"] / (r["steps"] / STEP_HZ) for r in agents if r["steps"]]
+    rates = [r["consensus_in_per_s"] for r in agents if r["consensus_in_per_s"] is not None]
     worst: dict[str, float] = {}
     for key, v in res["rmse"].items():
         f = key.split("/", 1)[1]

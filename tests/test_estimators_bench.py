@@ -56,15 +56,27 @@ def test_bench_mesh_json_over_real_zenoh(capsys):
 
 def _fake_run(k: int) -> dict:
     rows = [{"process": f"a{i}", "kind": "agent", "pid": i, "cpu_pct": 5.0 + i,
-             "rss_mib": 100.0, "step_overruns": i % 2, "steps": 300, "consensus_in": 30 * k}
+             "rss_mib": 100.0, "step_overruns": i % 2, "steps": 300,
+             "consensus_in_per_s": 2.0 * (k - 1)}
             for i in range(k)]
     rows += [{"process": "base", "kind": "base", "pid": 99, "cpu_pct": 4.0, "rss_mib": 80.0,
-              "step_overruns": None, "steps": None, "consensus_in": None},
+              "step_overruns": None, "steps": None, "consensus_in_per_s": None},
              {"process": "sim-a0", "kind": "vehicle-sim", "pid": 98, "cpu_pct": None,
-              "rss_mib": None, "step_overruns": None, "steps": None, "consensus_in": None}]
+              "rss_mib": None, "step_overruns": None, "steps": None,
+              "consensus_in_per_s": None}]
     return {"k": k, "rows": rows, "processes": k + 2, "processes_expected": 2 * k + 3,
             "exit": 0, "load_avg": 1.5,
             "rmse": {"a0/pf": 1.0, "a1/pf": 2.5, "a0/bayes": 3.0, "a1/bayes": None}}
+
+
+def test_bench_fleet_consensus_rate_from_health():
+    from protocol import Health
+
+    hs = [Health("a1", "agent", t, {"consensus_in.particles": int(4 * t), "steps": 1}, 0, None,
+                 {})
+          for t in (10.0, 11.0, 12.0, 13.0)]
+    assert bench_fleet.consensus_rate(hs, 11.0) == 4.0
+    assert bench_fleet.consensus_rate(hs, 13.0) is None
 
 
 def test_bench_fleet_curve_from_runs(tmp_path):
@@ -75,7 +87,7 @@ def test_bench_fleet_curve_from_runs(tmp_path):
     assert p["kinds"]["vehicle-sim"]["cpu_pct_mean"] is None
     assert p["cpu_pct_total"] == 15.0 and p["rss_mib_total"] == 280.0
     assert p["step_overruns"] == 1 and p["steps"] == 600
-    assert p["consensus_in_per_s_per_agent"] == 60 / 30.0  # 300 steps = 30 s at 10 Hz
+    assert p["consensus_in_per_s_per_agent"] == 2.0
     assert p["rmse_worst"] == {"pf": 2.5, "bayes": 3.0}
     points = [p, bench_fleet.aggregate(_fake_run(4))]
     table = bench_fleet.curve_table(points)

@@ -46,7 +46,7 @@ from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
 from sim.missions import agent_config as mission_agent_config
 
-GRACE_S = 3.0  # SIGTERM -> SIGKILL
+GRACE_S = 3.0  # SIGTERM -> SIGKILL (for up to 12 processes; 0.25 s more per process beyond)
 STARTUP_S = 1.0  # vehicle sims first, then the vehicle processes, then the base station
 
 
@@ -360,7 +360,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         outcome, dead = supervise(fleet, args.duration, stop)
     finally:
-        stragglers = stop_all(fleet.procs)
+        # 35 processes of K = 16 closing their Zenoh sessions at once need longer
+        stragglers = stop_all(fleet.procs, GRACE_S + 0.25 * max(0, len(fleet.procs) - 12))
         for s, h in old.items():
             signal.signal(s, h)
     if view == "tty":

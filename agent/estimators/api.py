@@ -22,7 +22,7 @@ fusion"); any other applies them one by one with ``apply_consensus``
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -133,6 +133,23 @@ def apply_one_by_one(
         else:
             out.append(None)
     return out
+
+
+def validate_each(
+    messages: Sequence[tuple[str, Any]], check: Callable[[str, Any], Any]
+) -> tuple[list[EstimatorInputError | None], list[Any]]:
+    """``check(sender, payload)`` on every message: (one entry per message, None or the
+    error that refused it; the checked payloads of the accepted ones, in order)."""
+    errors: list[EstimatorInputError | None] = []
+    valid: list[Any] = []
+    for sender, payload in messages:
+        try:
+            valid.append(check(sender, payload))
+        except EstimatorInputError as e:
+            errors.append(e)
+        else:
+            errors.append(None)
+    return errors, valid
 
 
 def fuse_consensus(

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._validate import as_point, as_positive, as_tile_payload
-from .api import Area, Estimate, EstimatorInputError, apply_one_by_one
+from .api import Area, Estimate, EstimatorInputError, apply_one_by_one, validate_each
 from .dispersion import dispersion_from_moments, lambda_max, mixture_moments
 from .hexgrid import HexGrid
 from .likelihood import bearing_log_likelihood, normalise_log_weights
@@ -179,8 +179,7 @@ class HexBayesFilter:
             if err is not None:
                 raise err
             return
-        check_sender(sender)
-        idx, probs = as_tile_payload(payload, self.grid.n)
+        idx, probs = self._received(sender, payload)
         m = self.densify(idx, probs)
         own = self._p.ravel()
         mo, co = self._moments(own)
@@ -193,6 +192,11 @@ class HexBayesFilter:
         self._channels[sender] = m.copy()
         self._set_from_log(logp)
         self._lambda_max = lam
+
+    def _received(self, sender, payload) -> tuple[np.ndarray, np.ndarray]:
+        """A neighbour's tile message, validated: (indices int64, probabilities float64)."""
+        check_sender(sender)
+        return as_tile_payload(payload, self.grid.n)
 
     def _fill(self, idx: np.ndarray, probs: np.ndarray) -> float:
         """The value :meth:`densify` gives the tiles a message does not list."""
@@ -224,16 +228,7 @@ class HexBayesFilter:
         """
         if self.fusion != "product":
             return apply_one_by_one(self, messages)
-        errors: list[EstimatorInputError | None] = []
-        parsed: list[tuple[np.ndarray, np.ndarray]] = []
-        for sender, payload in messages:
-            try:
-                check_sender(sender)
-                parsed.append(as_tile_payload(payload, self.grid.n))
-            except EstimatorInputError as e:
-                errors.append(e)
-            else:
-                errors.append(None)
+        errors, parsed = validate_each(messages, self._received)
         if not parsed:
             return errors
         p = self._p.ravel()  # a view: updated in place

@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import geo
 from ._validate import as_cloud, as_point, as_positive, as_scalar
-from .api import Area, Estimate, EstimatorInputError
+from .api import Area, Estimate, EstimatorInputError, validate_each
 from .dispersion import dispersion_mixture, lambda_max
 from .likelihood import bearing_log_likelihood, normalise_log_weights
 from .motion import random_walk
@@ -173,15 +173,7 @@ class ParticleFilter:
         the own set and the equal mixture of the received sets. A malformed message is
         refused (its entry is the error) and the rest are fused.
         """
-        errors: list[EstimatorInputError | None] = []
-        clouds: list[np.ndarray] = []
-        for sender, payload in messages:
-            try:
-                clouds.append(self._received(sender, payload))
-            except EstimatorInputError as e:
-                errors.append(e)
-            else:
-                errors.append(None)
+        errors, clouds = validate_each(messages, self._received)
         if not clouds:
             return errors
         lam = lambda_max(dispersion_mixture(self._p, clouds))

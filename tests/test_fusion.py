@@ -235,3 +235,44 @@ def test_core_fuses_a_steps_messages_in_one_call():
     assert calls[-1] == ["a2", "a3", "a4", "a5"]
     assert out.filters[0].consensus_applied == ("a2", "a3", "a4")
     assert [(r.sender, r.filter) for r in out.rejected] == [("a5", "pf")]
+
+
+def test_sixteen_agents_track_with_pure_cores():
+    """K = 16 on mission 1's layout, the 16 pure agent cores gossiping every message to
+    every peer (no network, no CPU contention): every filter of every agent tracks a
+    1 m/s target within the K = 2 loopback bound (6 m RMSE after a 10 s warm-up).
+    Measured: worst agent and filter 3.7 m (a16, bayes); 500 particles keep it short."""
+    import sim.missions
+    from basestation.layout import with_agents
+    from sim.missions import agent_config
+
+    m = with_agents(sim.missions.load(1), 16)
+    ids = [v.id for v in m.agents]
+    cores = []
+    for i, v in enumerate(m.agents):
+        d = agent_config(m, v.id, 1 + 10 * i, 500)
+        d["mavlink"] = {"endpoint": "udpin:127.0.0.1:1"}
+        c = AgentCore(parse_config(d))
+        c.on_own_state(0.0, np.array(v.start), 0.0)
+        cores.append(c)
+    err: dict[str, list[float]] = {}
+    for k in range(250):
+        t = 0.1 * k
+        target = np.array([25.0 + 30.0 * np.sin(t / 30.0), 45.0])
+        outs = []
+        for i, c in enumerate(cores):
+            c.on_target_truth(t, target)
+            outs.append(c.step(t + 0.001 * i))
+        for i, o in enumerate(outs):
+            for f in o.filters:
+                if t >= 10.0:
+                    err.setdefault(f"{ids[i]}/{f.name}", []).append(
+                        float(np.hypot(*(f.estimate.mean - target))))
+                if f.gossip is not None:
+                    for j, c in enumerate(cores):
+                        if j != i:
+                            c.on_consensus(t + 0.05, ids[i], f.key, f.gossip)
+    rmse = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in err.items()}
+    assert len(rmse) == 48
+    worst = max(rmse, key=rmse.get)
+    assert rmse[worst] < 6.0, (worst, rmse[worst])

@@ -149,6 +149,19 @@ def test_bayes_the_same_message_n_times_counts_once():
     np.testing.assert_allclose(g.probabilities, f.probabilities, rtol=1e-9, atol=1e-300)
 
 
+def test_bayes_a_message_listing_every_tile():
+    """The uniform prior's message lists every tile (no unlisted mass): fusing it leaves
+    the posterior as it was (a uniform factor), to rounding."""
+    fs = _bayes_fleet(1)
+    f = fs[0]
+    g = make_estimator("bayes", {}, f.area, np.random.default_rng(9))
+    idx, probs = g.consensus_payload()
+    assert idx.size == f.grid.n
+    before = f.probabilities
+    assert f.apply_consensus_batch([("a2", (idx, probs)), ("a3", (idx, probs))]) == [None] * 2
+    np.testing.assert_allclose(f.probabilities, before, rtol=1e-10, atol=1e-300)
+
+
 def test_bayes_one_message_matches_apply_consensus_and_refuses_bad_ones():
     fs = _bayes_fleet(3)
     pl = fs[1].consensus_payload()

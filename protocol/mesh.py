@@ -26,6 +26,7 @@ from .errors import MessageError
 from .inbox import Inbox, LivelinessEvent, Received
 from .keys import Keys
 from .messages import Message
+from .reconnect import apply_reconnect
 
 MODES = ("peer", "client", "router")
 CONFIG_KEYS = ("mode", "listen", "connect", "multicast_scouting", "gossip_scouting",
@@ -52,6 +53,8 @@ def make_config(spec: Mapping[str, Any] | str | os.PathLike | zenoh.Config | Non
     Dict keys (all optional): ``mode`` (peer|client|router, default peer), ``listen``
     and ``connect`` (endpoint lists), ``multicast_scouting`` and ``gossip_scouting``
     (bool), ``config_file`` (a Zenoh JSON5 file loaded first; the other keys override it).
+    Every config built here gets the radio link tuning of :mod:`protocol.reconnect`
+    (connect retry, lease, keep-alive) where it does not set its own.
     """
     if isinstance(spec, zenoh.Config):
         return spec
@@ -88,6 +91,7 @@ def make_config(spec: Mapping[str, Any] | str | os.PathLike | zenoh.Config | Non
             if not isinstance(spec[name], bool):
                 raise MeshConfigError(f"zenoh.{name}: expected true/false")
             conf.insert_json5(path, json.dumps(spec[name]))
+    apply_reconnect(conf)
     return conf
 
 

@@ -1,0 +1,78 @@
+"""Link tuning for a lossy radio: how fast a Zenoh session comes back after an outage.
+
+Every Zenoh config pfleet builds goes through :func:`protocol.mesh.make_config`, which
+calls :func:`apply_reconnect`; the shipped ``deploy/zenoh/*.json5`` carry the same values
+literally (``tests/test_reconnect.py`` checks both). The settings (Zenoh 1.10 keys):
+
+``connect/retry``                 ``period_init_ms`` 200, ``period_max_ms`` 500,
+                                  ``period_increase_factor`` 1.5. Zenoh's default
+                                  (1000 / 4000 / 2) leaves a returning boat unheard for
+                                  2.6-3.0 s; tuned, the session is back in ~0.06 s. The
+                                  first period is also the timeout of one connect try.
+``transport/link/tx/lease``       3000 ms (default 10000): a peer that sends nothing for
+                                  this long is declared gone (its liveliness tokens
+                                  vanish) and reconnected by the retry above.
+``transport/link/tx/keep_alive``  4 (default): a keep-alive every lease / 4 = 750 ms on
+                                  an otherwise idle link.
+
+Trade-off (deploy/README.md, "Reconnection"): a shorter retry period costs connect
+attempts to an absent peer (2 per second per endpoint, one TCP SYN each: ~0.5 KB/s for
+a four-host fleet; no TLS handshake until TCP connects); a shorter lease turns a radio
+gap longer than 3 s into a "peer gone" event and a new session (handshake, TLS included,
+re-declared subscribers and tokens; what was queued for that peer is lost), and an
+outage shorter than the lease heals only when TCP retransmits (its back-off), so it can
+cost up to about the lease on return. 3 s is the middle: a WiFi roam or a hull shadow of
+a second or two keeps the session; a boat out of range is seen gone within 3-4 s.
+
+Rule for a config file: a key the file does not set (or sets to Zenoh's own default)
+gets the tuned value; a file that sets another value keeps it.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Protocol
+
+#: connect retry (ms, factor): ``connect/retry``
+CONNECT_RETRY: dict[str, Any] = {"period_init_ms": 200, "period_max_ms": 500,
+                                 "period_increase_factor": 1.5}
+#: link lease (ms) and keep-alives per lease: ``transport/link/tx/{lease,keep_alive}``
+LEASE_MS = 3000
+KEEP_ALIVE = 4
+#: Zenoh 1.10's own defaults (a file value equal to these counts as "not set")
+ZENOH_DEFAULT_LEASE_MS = 10000
+ZENOH_DEFAULT_KEEP_ALIVE = 4
+
+#: (config path, tuned value, Zenoh's default or None when the key is unset by default)
+SETTINGS: tuple[tuple[str, Any, Any], ...] = (
+    ("connect/retry", CONNECT_RETRY, None),
+    ("transport/link/tx/lease", LEASE_MS, ZENOH_DEFAULT_LEASE_MS),
+    ("transport/link/tx/keep_alive", KEEP_ALIVE, ZENOH_DEFAULT_KEEP_ALIVE),
+)
+
+
+def peer_lost_within_s() -> float:
+    """Upper bound on how long after a link goes silent a peer is reported gone.
+
+    The lease plus one keep-alive interval (Zenoh checks the lease on that period).
+    """
+    return (LEASE_MS + LEASE_MS / KEEP_ALIVE) / 1000.0
+
+
+class _Config(Protocol):
+    def get_json(self, key: str) -> str: ...
+    def insert_json5(self, key: str, value: str) -> None: ...
+
+
+def apply_reconnect(conf: _Config) -> _Config:
+    """Set the tuned values on a ``zenoh.Config`` where it does not set its own."""
+    for path, value, default in SETTINGS:
+        current = json.loads(conf.get_json(path))
+        if current is None or current == default:
+            conf.insert_json5(path, json.dumps(value))
+    return conf
+
+
+def tuned(conf: _Config) -> dict[str, Any]:
+    """The three settings as ``conf`` has them (for checks and preflight)."""
+    return {path: json.loads(conf.get_json(path)) for path, _, _ in SETTINGS}

@@ -47,7 +47,7 @@ from agent.feed import (
 from agent.geo import LocalFrame
 from agent.publish import step_messages
 from protocol.codec import encode
-from protocol.inbox import Inbox, LivelinessEvent, Received
+from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
 from protocol.keys import Keys
 from protocol.log import LogWriter
 from protocol.messages import (
@@ -62,6 +62,7 @@ from protocol.messages import (
     VehicleCommand,
     VehicleState,
 )
+from protocol.peers import PeerWatch
 
 log = logging.getLogger("pfleet.agent")
 
@@ -157,6 +158,8 @@ class AgentNode:
         self._runner: CommandRunner | None = None
         self._sensor: RealSensor | None = None
         self._last_state: Any = None
+        self.peers = PeerWatch(self.id, self.keys, lambda name, data, t_ns: self._record(
+            local_topic(self.id, name), data, t_ns))
 
     # ------------------------------------------------------------------ plumbing
     def _record(self, topic: str, payload: Message | bytes | dict, t_ns: int) -> None:
@@ -197,9 +200,12 @@ class AgentNode:
                 "key": item.key[:256], "kind": kind, "error": (item.error or "")[:300],
                 "size": len(item.payload)}, t_ns)
 
-    def _handle(self, item: Received | LivelinessEvent) -> None:
+    def _handle(self, item: Received | LivelinessEvent | TransportChange) -> None:
         t_ns = time.time_ns()
         t = t_ns / 1e9
+        self.peers.on_item(item, t_ns)  # real outages: silence, liveliness, transports
+        if isinstance(item, TransportChange):
+            return
         if isinstance(item, LivelinessEvent):
             self._record(local_topic(self.id, "liveliness"),
                          {"key": item.key, "alive": item.alive}, t_ns)
@@ -354,8 +360,10 @@ class AgentNode:
         if self._sensor is not None:
             c.update(self._sensor.counters())
             sensor = self._sensor.status(t_ns / 1e9)
+        peer_counters, peers = self.peers.health(t_ns)
+        c.update(peer_counters)
         msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters,
-                     sensor=sensor)
+                     sensor=sensor, peers=peers)
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
@@ -387,6 +395,8 @@ class AgentNode:
             self._sensor = RealSensor(cfg.sensor, step_rate_hz=cfg.step_rate_hz)
             stack.callback(self._sensor.close)
         self._subscribe()
+        self._mesh.watch_liveliness(self.keys.liveliness(), self.inbox)
+        self._mesh.watch_transports(self.inbox)
         self._mesh.declare_token(self.keys.liveliness(self.id, self.role))
 
     def run(self) -> int:

@@ -16,7 +16,13 @@ be checked against (and regenerated from) the logs:
   malformed-payload count (``inbox.rejected.*``, per agent, same for each filter);
 * link-loss windows: the LinkCommands in ``base.mcap`` (first publication + duration)
   and, from the agents' logs, the ones they received from other tools; every drop is
-  classified as inside a window (0.5 s slack for delivery) or outside.
+  classified as inside a window (0.5 s slack for delivery) or outside;
+* real outages (``real_outages``), beside those commanded windows: per directed link
+  ``sender>receiver``, every time the receiving agent heard nothing at all from the
+  sender for :data:`protocol.peers.SILENT_AFTER_S` (its log records every message it
+  took off the mesh, so an emulated dropout, which drops after receipt, never shows
+  here): ``start`` = last message before, ``end`` = first message after (None: still
+  out at the end of the receiver's log, kept only when it began 5 s before that end).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from typing import Any
 
 from protocol import Estimate, Health, Keys, LinkCommand, VehicleState
 from protocol.log import read_log
+from protocol.peers import SENDER_KINDS, SILENT_AFTER_S, Outage, outages
 
 WARMUP_S = 10.0
 WINDOW_SLACK_S = 0.5
@@ -86,7 +93,8 @@ def _inside(t: float, windows: list[tuple[float, float]]) -> bool:
 
 def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list[str],
               prefix: str = "pfleet", warmup_s: float = WARMUP_S,
-              t0: float | None = None) -> dict[str, Any]:
+              t0: float | None = None,
+              silent_after_s: float = SILENT_AFTER_S) -> dict[str, Any]:
     """The summary dict of a run (see module docstring)."""
     run_dir = Path(run_dir)
     keys = Keys(prefix)
@@ -96,16 +104,23 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
         t0 = times[0] if times else (windows[0][0] if windows else 0.0)
     t_start = t0
     rows: list[dict[str, Any]] = []
+    real: list[Outage] = []
     for a in agents:
         path = run_dir / f"{a}.mcap"
         est: dict[str, list[tuple[float, float, float | None]]] = defaultdict(list)
         received: dict[str, int] = defaultdict(int)
         drops: dict[str, list[float]] = defaultdict(list)
         health: Health | None = None
+        heard: list[tuple[float, str]] = []
+        last_t: float | None = None
         if path.is_file():
             for r in read_log(path):
                 m = r.message
                 info = keys.parse(r.topic)
+                last_t = r.log_time_ns / 1e9
+                if m is not None and info is not None and info.kind in SENDER_KINDS \
+                        and info.owner != a:
+                    heard.append((last_t, info.owner))
                 if isinstance(m, Estimate) and m.agent == a:
                     p = _interp(times, pts, m.time)
                     if p is not None:
@@ -120,6 +135,7 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
                     drops[str(r.data.get("filter"))].append(r.log_time_ns / 1e9)
                 elif isinstance(m, Health) and m.process == a:
                     health = m
+        real += outages(sorted(heard), a, silent_after_s, end=last_t)
         malformed = 0
         if health is not None:
             malformed = sum(v for k, v in health.counters.items()
@@ -153,8 +169,15 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
         "t0": t_start,
         "link_windows": [[round(a - t_start, 3), round(b - t_start, 3) if math.isfinite(b)
                           else None] for a, b in windows],
+        "real_outages": [_outage_row(o, t_start) for o in sorted(real, key=lambda o: o.start)],
         "rows": rows,
     }
+
+
+def _outage_row(o: Outage, t0: float) -> dict[str, Any]:
+    return {"link": f"{o.sender}>{o.receiver}", "start": round(o.start - t0, 3),
+            "end": None if o.end is None else round(o.end - t0, 3),
+            "length": None if o.end is None else round(o.end - o.start, 3)}
 
 
 def _rms(xs: list[float]) -> float | None:
@@ -181,4 +204,8 @@ def table(summary: dict[str, Any]) -> str:
     if summary.get("link_windows"):
         lines.append("link-loss windows (s from start): " + ", ".join(
             f"{a:.1f}-{'end' if b is None else f'{b:.1f}'}" for a, b in summary["link_windows"]))
+    if summary.get("real_outages"):
+        lines.append("real outages (s from start, sender>receiver): " + ", ".join(
+            f"{o['link']} {o['start']:.1f}-" + ("end" if o["end"] is None else f"{o['end']:.1f}")
+            for o in summary["real_outages"]))
     return "\n".join(lines)

@@ -40,11 +40,21 @@ class LivelinessEvent:
     info: KeyInfo | None = None
 
 
+@dataclass(frozen=True)
+class TransportChange:
+    """A Zenoh transport (session with another node ``zid``) opened or closed."""
+
+    zid: str
+    opened: bool
+    recv_time_ns: int
+    whatami: str = ""
+
+
 class Inbox:
     """Bounded FIFO; when full the oldest item is dropped (and counted as ``overflow``).
 
     Counters: ``received.<kind>`` (accepted), ``rejected.<kind>`` (bad messages),
-    ``overflow``, ``liveliness``; ``last_error`` is the latest rejection reason.
+    ``overflow``, ``liveliness``, ``transport``; ``last_error`` is the latest rejection reason.
     """
 
     def __init__(self, maxlen: int = 10_000, keep_rejected: bool = False) -> None:

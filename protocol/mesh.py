@@ -23,7 +23,7 @@ import zenoh
 
 from .codec import decode, encode
 from .errors import MessageError
-from .inbox import Inbox, LivelinessEvent, Received
+from .inbox import Inbox, LivelinessEvent, Received, TransportChange
 from .keys import Keys
 from .messages import Message
 from .reconnect import apply_reconnect
@@ -244,6 +244,28 @@ class Mesh:
         sub = self.session.liveliness().declare_subscriber(key_expr, on_token, history=history)
         self._entities.append(sub)
         return sub
+
+    def watch_transports(self, inbox: Inbox, history: bool = True) -> Any:
+        """Enqueue a :class:`TransportChange` whenever a Zenoh transport opens or closes.
+
+        A transport is this session's link to one other Zenoh node (by its Zenoh id):
+        it closes when the peer's lease expires and reopens when the connect retry
+        reaches it again (:mod:`protocol.reconnect`).
+        """
+
+        def on_event(ev: Any) -> None:
+            try:
+                tr = ev.transport
+                inbox.accept("transport", TransportChange(
+                    str(tr.zid), ev.kind == zenoh.SampleKind.PUT, time.time_ns(),
+                    str(tr.whatami)))
+            except Exception as e:
+                inbox.reject("transport", "?", b"", f"{type(e).__name__}: {e}")
+
+        listener = self.session.info.declare_transport_events_listener(on_event,
+                                                                        history=history)
+        self._entities.append(listener)
+        return listener
 
     def alive(self, key_expr: str, timeout: float = 1.0) -> list[str]:
         """Keys of the liveliness tokens currently matching ``key_expr``."""

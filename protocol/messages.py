@@ -350,6 +350,7 @@ class Health(Message):
     mavlink_age: float | None = None  # s since the last autopilot message; None = no link
     filters: dict = field(default_factory=dict)  # filter name -> plain dict of its state
     sensor: dict = field(default_factory=dict)  # real DoA sensor: kind, link, latency
+    peers: dict = field(default_factory=dict)  # peer id -> plain dict (protocol/peers.py)
 
     def __post_init__(self) -> None:
         self._set("process", c.ident("process", self.process))
@@ -365,6 +366,12 @@ class Health(Message):
                 raise MessageError(f"filters.{k}: expected a map")
         self._set("filters", f)
         self._set("sensor", c.plain_dict("sensor", self.sensor))
+        p = c.plain_dict("peers", self.peers)
+        for k, v in p.items():
+            c.ident("peers key", k)
+            if not isinstance(v, dict):
+                raise MessageError(f"peers.{k}: expected a map")
+        self._set("peers", p)
 
 
 #: wire type name -> class

@@ -3,6 +3,13 @@
 Only the namespaces' own addresses (10.231.<net>.0/24, made here and nowhere else) are
 used; the bridge has no address, so nothing crosses into the host's own network.
 Needs root and iproute2; :func:`unavailable_reason` says why a lab can't be built.
+
+Radio outages: :meth:`NetnsLab.cut` takes directed links ``(sender, receiver)`` down,
+:meth:`NetnsLab.restore` brings them back. A directed link is cut by an nftables rule in
+the receiver's namespace dropping every IPv4 packet from the sender (silently, as a
+radio out of range: the sender's packets just vanish); a one-way cut leaves the other
+direction's packets flowing. Needs ``nft`` (Debian package ``nftables``, which
+``make lab-deps`` installs); :func:`cut_unavailable_reason` says why not.
 """
 
 from __future__ import annotations
@@ -10,6 +17,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 
@@ -31,16 +39,49 @@ def unavailable_reason() -> str | None:
     return None
 
 
+def cut_unavailable_reason() -> str | None:
+    """None if links can be cut (nft works inside a namespace), else why not."""
+    reason = unavailable_reason()
+    if reason is not None:
+        return reason
+    if shutil.which("nft") is None:
+        return "nft not found (apt-get install nftables, or `make lab-deps`)"
+    probe = f"pfnft{os.getpid() % 100000}"
+    _ip("netns", "add", probe, check=False)
+    try:
+        r = subprocess.run(["ip", "netns", "exec", probe, "nft", "-f", "-"],
+                           input=_ruleset([]), capture_output=True, text=True)
+        if r.returncode != 0:
+            return f"nft does not work in a namespace: {r.stderr.strip()[:200]}"
+    finally:
+        _ip("netns", "del", probe, check=False)
+    return None
+
+
+def _ruleset(drop_from: Iterable[str]) -> str:
+    """The receiver's whole nftables ruleset: drop IPv4 from each address in ``drop_from``."""
+    rules = "".join(f"    ip saddr {a} drop\n" for a in sorted(drop_from))
+    return ("flush ruleset\n"
+            "table inet pfcut {\n  chain input {\n"
+            "    type filter hook input priority 0; policy accept;\n"
+            f"{rules}  }}\n}}\n")
+
+
 @dataclass
 class NetnsLab:
-    """Hosts named ``hosts`` on one bridge; ``address[host]`` is each one's IPv4 address."""
+    """Hosts named ``hosts`` on one bridge; ``address[host]`` is each one's IPv4 address.
+
+    ``tag`` tells two labs of one process apart (names of bridges and namespaces).
+    """
 
     hosts: list[str]
     net: int = field(default_factory=lambda: 1 + os.getpid() % 250)
     address: dict[str, str] = field(default_factory=dict)
+    tag: str = ""
 
     def __post_init__(self) -> None:
-        tag = f"{os.getpid() % 100000}"
+        tag = f"{os.getpid() % 100000}{self.tag}"
+        self._cut: set[tuple[str, str]] = set()
         self.bridge = f"pfbr{tag}"
         self.ns = {h: f"pf{tag}-{h}" for h in self.hosts}
         self._veth = {h: f"pv{tag}{i}" for i, h in enumerate(self.hosts)}
@@ -69,6 +110,29 @@ class NetnsLab:
     def command(self, host: str, argv: list[str]) -> list[str]:
         """``argv`` prefixed so that it runs inside ``host``'s namespace."""
         return ["ip", "netns", "exec", self.ns[host], *argv]
+
+    def _apply(self, receivers: Iterable[str]) -> None:
+        for r in set(receivers):
+            ruleset = _ruleset(self.address[s] for s, rr in self._cut if rr == r)
+            subprocess.run(["ip", "netns", "exec", self.ns[r], "nft", "-f", "-"],
+                           input=ruleset, check=True, capture_output=True, text=True)
+
+    def cut(self, links: Iterable[tuple[str, str]]) -> None:
+        """Take the directed links ``(sender, receiver)`` down (all at once per receiver)."""
+        links = [(s, r) for s, r in links]
+        self._cut.update(links)
+        self._apply(r for _, r in links)
+
+    def restore(self, links: Iterable[tuple[str, str]] | None = None) -> None:
+        """Bring the directed links back (every cut link for None)."""
+        links = sorted(self._cut) if links is None else [(s, r) for s, r in links]
+        self._cut.difference_update(links)
+        self._apply(r for _, r in links)
+
+    @property
+    def cut_links(self) -> set[tuple[str, str]]:
+        """The directed links currently down."""
+        return set(self._cut)
 
     def tear_down_host(self, host: str) -> None:
         """Remove one host from the network (its veth and namespace)."""

@@ -21,3 +21,27 @@ def test_windows_from_base_and_agent_logs(tmp_path):
         w.write(K.link_command("all"), LinkCommand("dropout-9.all", SPEC), 30 * 10**9)
         w.write(K.link_command("a1"), LinkCommand("dropout-7.a1", SPEC, "clear"), 40 * 10**9)
     assert link_windows(tmp_path, ["a1", "a2"], K) == [(20.0, 25.0), (30.0, 35.0)]
+
+
+def test_real_outages_per_directed_link_beside_the_commanded_windows(tmp_path):
+    """a2 heard a1 at 5 Hz except for 20 s; a1 heard a2 throughout; an emulated dropout
+    (messages still arrive and are recorded) is a commanded window, never a real one."""
+    from basestation.summary import summarize, table
+    from protocol import VehicleState
+
+    def state(v: str, t: float) -> VehicleState:
+        return VehicleState(v, "agent", t, 0.0, 0.0, 42.0, -71.0, 0.0, 0.0, 0.0, 3, False)
+
+    with LogWriter(tmp_path / "a2.mcap") as w:
+        for i in range(300):  # 0 .. 59.8 s
+            t = i / 5
+            if not 10.0 < t < 30.0:
+                w.write(K.state("a1"), state("a1", t), int(t * 1e9))
+        w.write(K.link_command("a2"), LinkCommand("b1.link.schedule.1.a2", SPEC), 40 * 10**9)
+    with LogWriter(tmp_path / "a1.mcap") as w:
+        for i in range(300):
+            w.write(K.state("a2"), state("a2", i / 5), int(i / 5 * 1e9))
+    s = summarize(tmp_path, ["a1", "a2"], "t", ["pf"], t0=0.0)
+    assert s["real_outages"] == [{"link": "a1>a2", "start": 10.0, "end": 30.0, "length": 20.0}]
+    assert s["link_windows"] == [[40.0, 45.0]]
+    assert "real outages (s from start, sender>receiver): a1>a2 10.0-30.0" in table(s)

@@ -34,9 +34,12 @@ One step ``step(t)``
 2. Delayed consensus messages due at ``t`` are released by the link emulator.
 3. The simulated DoA sensor (``[sensor] kind = "simulated"``) samples if due.
 4. Per filter, in config order:
-   a. dropout mode = forced (``set_dropout``) or a ``dropout`` link spec active on a
-      link into this agent (reason ``"command"``) or no consensus applied for
-      ``starved_after_s`` (reason ``"starved"``); passed to ``set_dropout``;
+   a. dropout mode = forced (``set_dropout``) or ``dropout`` link specs active on the
+      links from every peer that offered consensus within ``starved_after_s`` (any
+      dropout spec into this agent when none did; reason ``"command"``), or no consensus
+      applied for ``starved_after_s`` (reason ``"starved"``); passed to ``set_dropout``.
+      So a link cut in one direction only (``a1>a2``) puts a2 in dropout, not a1, and
+      a cut from one peer is no dropout while another still gets through;
    b. ``predict(own_pos)`` (motion model + spreading);
    c. ``update_bearing`` with every bearing buffered since the last step, in order
       (positions: the one given with the bearing, else own position when it arrived);
@@ -78,6 +81,8 @@ from agent.sensor import SimulatedDoa
 
 #: Scheduling slack so that a rate equal to the step rate never skips to float error.
 _SLACK = 1e-6
+#: Senders remembered for the dropout decision at most (bounded against junk ids).
+_MAX_SENDERS = 1024
 
 EstimatorFactory = Callable[[str, dict, Any, np.random.Generator], Estimator]
 
@@ -198,6 +203,7 @@ class AgentCore:
         self._truth_t: float | None = None
         self._bearings: list[AppliedBearing] = []
         self._forced = False
+        self._offered: dict[str, float] = {}  # sender -> last consensus offer (any fate)
         self._t0: float | None = None
         self._index = 0
 
@@ -275,6 +281,8 @@ class AgentCore:
         slot = self._by_key.get(filter_key)
         if slot is None:
             return ConsensusVerdict(False, "unknown_filter")
+        if sender in self._offered or len(self._offered) < _MAX_SENDERS:
+            self._offered[sender] = t
         v = self.links.offer(t, sender, (filter_key, payload))
         if v.delivered:
             slot.pending.append((sender, payload))
@@ -306,7 +314,8 @@ class AgentCore:
     def _dropout(self, slot: _FilterSlot, t: float) -> str | None:
         if self._forced:
             return "forced"
-        if self.links.dropout_active(t):
+        recent = [s for s, last in self._offered.items() if t - last <= self.cfg.starved_after_s]
+        if self.links.dropout_active(t, recent):
             return "command"
         last = self._last_consensus(slot)
         if last is not None and t - last > self.cfg.starved_after_s:

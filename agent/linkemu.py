@@ -137,9 +137,19 @@ class LinkEmulator:
         self._specs = [a for a in self._specs if a.t_until > t]
         return [a.spec for a in self._specs if a.active(t)]
 
-    def dropout_active(self, t: float) -> bool:
-        """Whether a full ``dropout`` spec into this receiver is active at ``t``."""
-        return any(s.model == "dropout" for s in self.active_specs(t))
+    def dropout_active(self, t: float, senders: Iterable[str] = ()) -> bool:
+        """Whether a full ``dropout`` cuts this receiver off at ``t``.
+
+        With ``senders`` (the peers currently sending to it): only when active dropout
+        specs cover the link from *every* one of them, so a link lost in one direction
+        or from one peer only is not a dropout while others still get through. Without:
+        whether any dropout spec into this receiver is active.
+        """
+        specs = [s for s in self.active_specs(t) if s.model == "dropout"]
+        senders = list(senders)
+        if not specs or not senders:
+            return bool(specs)
+        return all(any(s.covers(x, self.receiver) for s in specs) for x in senders)
 
     # --- traffic -------------------------------------------------------------
     def _rng(self, serial: int, sender: str) -> np.random.Generator:

@@ -4,6 +4,13 @@
 codes; the shell clears the terminal or, with ``--view plain``, just prints it). A
 vehicle unheard for :data:`basestation.monitor.SILENT_AFTER_S` seconds is marked
 ``!! SILENT`` in its row and counted in the header.
+
+Two kinds of link loss are shown apart: ``LINK LOSS`` lists the emulated windows the
+base station commanded (the receivers' link emulators drop consensus on purpose);
+``REAL OUTAGES`` lists the directed links ``sender>receiver`` over which a receiver
+reports, in its Health's ``peers`` map (``protocol/peers.py``), that it hears nothing
+at all: a boat out of radio range, for how long (on the receiver's clock), and
+``gone`` once the sender's liveliness expired too.
 """
 
 from __future__ import annotations
@@ -56,6 +63,19 @@ def _window_text(w: tuple[float, float, dict[str, Any], str], now: float) -> str
             f"{','.join(spec['links'])} [{source}, {left}]")
 
 
+def real_outages(m: Monitor) -> list[str]:
+    """``sender>receiver <s>s[ gone]`` for each link a receiver's last Health reports out."""
+    out = []
+    for proc, (_rt, h) in sorted(m.health.items()):
+        for peer, st in sorted(h.peers.items()):
+            since = st.get("down_since")
+            if st.get("up") or not isinstance(since, (int, float)):
+                continue
+            gone = " gone" if st.get("alive") is False else ""
+            out.append(f"{peer}>{proc} {max(0.0, h.time - since):.0f}s{gone}")
+    return out
+
+
 def render(v: ViewInput) -> str:
     """The frame for ``v``."""
     m, now = v.monitor, v.now
@@ -69,6 +89,10 @@ def render(v: ViewInput) -> str:
         lines.append("LINK LOSS: " + "; ".join(_window_text(w, now) for w in v.windows))
     else:
         lines.append("links: nominal")
+    real = real_outages(m)
+    if real:
+        lines.append("REAL OUTAGES (sender>receiver, as the receiver hears it): "
+                     + "; ".join(real))
     lines.append("")
 
     rows = []

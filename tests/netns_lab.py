@@ -17,8 +17,13 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+_ROOT = Path(__file__).resolve().parents[1]
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -143,3 +148,54 @@ class NetnsLab:
         for h in self.hosts:
             self.tear_down_host(h)
         _ip("link", "del", self.bridge, check=False)
+
+
+class Procs:
+    """Processes started in the lab's namespaces; ``stop()`` ends every one of them."""
+
+    def __init__(self, lab: NetnsLab, root: Path) -> None:
+        self.lab, self.root = lab, root
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.files: list[IO[bytes]] = []
+
+    def start(self, name: str, host: str, args: list[str]) -> subprocess.Popen:
+        out = open(self.root / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop()
+        self.files.append(out)
+        env = {**os.environ, "PYTHONPATH": str(_ROOT), "PYTHONUNBUFFERED": "1"}
+        # `ip netns exec` execs the command: the pid is the process's own
+        p = subprocess.Popen(self.lab.command(host, [sys.executable, "-m", "pfleet_cli", *args]),
+                             stdout=out, stderr=subprocess.STDOUT, env=env, cwd=self.root)
+        self.procs[name] = p
+        return p
+
+    def stop_one(self, name: str, timeout: float = 5.0) -> int | None:
+        p = self.procs[name]
+        if p.poll() is None:
+            p.terminate()
+        try:
+            return p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            return p.wait(5)
+
+    def stop(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for name in self.procs:
+            self.stop_one(name)
+        for f in self.files:
+            f.close()
+
+    def alive(self) -> dict[str, bool]:
+        return {n: p.poll() is None for n, p in self.procs.items()}
+
+    def log(self, name: str) -> str:
+        return (self.root / f"{name}.log").read_text(errors="replace")[-3000:]
+
+
+def read_records(path: Path) -> list:
+    """A run log's protocol messages and ``local/`` records."""
+    from protocol.log import read_log
+
+    return [r for r in read_log(path) if r.message is not None or r.topic.startswith("local/")]

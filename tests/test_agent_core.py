@@ -162,3 +162,30 @@ def test_relative_bearings_are_made_global_with_heading():
     o = core.step(0.0)
     (b,) = o.bearings
     assert b.bearing == pytest.approx(np.pi / 2) and b.relative == pytest.approx(-np.pi / 2)
+
+
+def test_a_link_lost_in_one_direction_or_from_one_peer_only():
+    """a1>a2 cut: a2 (the receiver) is in dropout, a1 (still hearing a2) is not; with a
+    third agent still getting through to a2, cutting a1>a2 is no dropout for a2."""
+    a, b = _pair()
+    _run(a, b, 10)
+    for c in (a, b):
+        c.on_link_spec(1.0, {"links": ["a1>a2"], "model": "dropout", "duration": 5.0})
+    outs = _run(a, b, 10, t0=1.0)
+    oa, ob = outs[-1]
+    assert all(f.dropout_reason == "command" for f in ob.filters)
+    assert not any(f.dropout for f in oa.filters)
+    assert all(f.consensus_applied == () for o in outs[1:] for f in o[1].filters)
+    assert any(f.consensus_applied for o in outs for f in o[0].filters)  # a1 still hears a2
+    # a3 keeps reaching a2: a2 hears someone, so the cut from a1 alone is no dropout
+    c3 = AgentCore(_cfg("a3", seed=7))
+    c3.on_own_state(2.0, np.array([0.0, 80.0]), 0.0)
+    for k in range(10):
+        t = 2.0 + k * 0.1
+        o3 = c3.step(t)
+        for f in o3.filters:
+            if f.gossip is not None:
+                b.on_consensus(t, "a3", f.name, f.gossip)
+        assert b.on_consensus(t, "a1", "pf", np.zeros((5, 2))).reason == "dropout"
+        ob = b.step(t)
+    assert not any(f.dropout for f in ob.filters), [f.dropout_reason for f in ob.filters]

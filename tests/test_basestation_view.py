@@ -78,3 +78,15 @@ def test_render_shows_rows_errors_and_silent_mark() -> None:
 def test_render_empty_fleet_and_nominal_links() -> None:
     text = render(ViewInput(Monitor(), 0.0, "m", 0.0, (("a1", "agent"),)))
     assert "links: nominal" in text and "!! 1 SILENT: a1" in text
+
+
+def test_real_outages_are_shown_apart_from_the_commanded_link_loss() -> None:
+    m = _fleet()
+    peers = {"a1": {"up": False, "alive": False, "heard_age": 12.0, "lost": 1,
+                    "down_since": 20.0},
+             "t": {"up": True, "alive": True, "heard_age": 0.1, "lost": 0, "down_since": None}}
+    m.on_message("k", Health("a2", "agent", 32.0, {}, peers=peers), 32.0)
+    text = render(ViewInput(m, 32.5, "mission1", 42.0, (("a1", "agent"), ("a2", "agent"))))
+    assert "links: nominal" in text  # nothing commanded ...
+    assert "REAL OUTAGES (sender>receiver, as the receiver hears it): a1>a2 12s gone" in text
+    assert "t>a2" not in text  # ... and t is heard

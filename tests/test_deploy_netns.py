@@ -36,11 +36,10 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import IO
 
 import pytest
 
-from tests.netns_lab import NetnsLab, unavailable_reason
+from tests.netns_lab import NetnsLab, Procs, read_records, unavailable_reason
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -77,56 +76,6 @@ def _mission() -> str:
     return text[: text.index("[[dropout]]")] + (
         f"\n[[dropout]]\nstart = {DROP_START}\nduration = {DROP_LEN}\n"
         'links = ["*"]\nmodel = "dropout"\n')
-
-
-class Procs:
-    """Processes started in the lab's namespaces; ``stop()`` ends every one of them."""
-
-    def __init__(self, lab: NetnsLab, root: Path) -> None:
-        self.lab, self.root = lab, root
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.files: list[IO[bytes]] = []
-
-    def start(self, name: str, host: str, args: list[str]) -> subprocess.Popen:
-        out = open(self.root / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop()
-        self.files.append(out)
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-        # `ip netns exec` execs the command: the pid is the process's own
-        p = subprocess.Popen(self.lab.command(host, [sys.executable, "-m", "pfleet_cli", *args]),
-                             stdout=out, stderr=subprocess.STDOUT, env=env, cwd=self.root)
-        self.procs[name] = p
-        return p
-
-    def stop_one(self, name: str, timeout: float = 5.0) -> int | None:
-        p = self.procs[name]
-        if p.poll() is None:
-            p.terminate()
-        try:
-            return p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            return p.wait(5)
-
-    def stop(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.terminate()
-        for name in self.procs:
-            self.stop_one(name)
-        for f in self.files:
-            f.close()
-
-    def alive(self) -> dict[str, bool]:
-        return {n: p.poll() is None for n, p in self.procs.items()}
-
-    def log(self, name: str) -> str:
-        return (self.root / f"{name}.log").read_text(errors="replace")[-3000:]
-
-
-def _records(path: Path) -> list:
-    from protocol.log import read_log
-
-    return [r for r in read_log(path) if r.message is not None or r.topic.startswith("local/")]
 
 
 def _health(recs: list, vid: str) -> list[tuple[float, dict[str, int]]]:
@@ -223,8 +172,8 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
             assert all(alive.values()), {n: procs.log(n) for n, a in alive.items() if not a}
         finally:
             procs.stop()
-    logs = {v: _records(run_dir / v / f"{v}.mcap") for v in ("t", *AGENTS)}
-    base = _records(run_dir / "base" / "base.mcap")
+    logs = {v: read_records(run_dir / v / f"{v}.mcap") for v in ("t", *AGENTS)}
+    base = read_records(run_dir / "base" / "base.mcap")
 
     # 1. the mesh formed across hosts
     for vid in AGENTS:

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-offline test lint bench bench-fleet results clean
+.PHONY: demo demo-offline test lint bench bench-fleet results clean lab-deps
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "pfleet needs Python >= 3.11, found " + sys.version.split()[0])'
@@ -19,9 +19,19 @@ demo: $(STAMP)
 demo-offline: $(STAMP)
 	$(BIN)/python -m sim.demo
 
-test: $(STAMP)
+test: $(STAMP) lab-deps
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# The network-namespace outage tests cut links with nftables: install it where we can
+# (root with apt-get); elsewhere those tests skip and say why.
+lab-deps:
+	@if [ "$$(id -u)" = 0 ] && ! command -v nft >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then \
+	  echo "lab-deps: installing nftables for the netns outage tests"; \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q nftables >/dev/null 2>&1 || \
+	  { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q nftables >/dev/null 2>&1; } || \
+	  echo "lab-deps: could not install nftables; the netns outage tests will skip"; \
+	fi
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -30,10 +30,12 @@ What it proves, from the agents' own run logs (MCAP):
 * the run summary (``basestation.summary``) lists the real outage per directed link
   beside the (here: no) commanded windows;
 * a one-way cut: a2 hears nothing from a1 from the cut on and its filters go to dropout
-  ("starved"); over TCP the reverse direction also stops within the lease (a2's
-  acknowledgements never reach... a1's never reach a2, so a2's session to a1 expires):
-  a one-way radio loss is a two-way Zenoh outage. Both directions show in the summary
-  as separate directed windows, a1>a2 from the cut, a2>a1 no earlier.
+  ("starved"); over TCP the reverse direction stops too, soon after (a1's
+  acknowledgements never reach a2, whose send window fills; then a2's lease of a1
+  expires): a one-way radio loss is a two-way Zenoh outage. Both directions show in the
+  summary as separate directed windows, a1>a2 from the cut, a2>a1 no earlier.
+
+Figures measured here: docs/reconnect.md (``pytest -s`` prints them).
 """
 
 from __future__ import annotations

@@ -10,8 +10,9 @@ callbacks only enqueue (protocol.mesh / protocol.inbox); one main loop at ~20 Hz
    update the monitor, feed acks, states and liveliness to the tracker;
 2. ``tracker.tick(now)``: publish (and record) the commands due;
 3. about once a second, publish its own Health (``P/base/health``: the inbox counters,
-   and a time stamp peers' ``pfleet preflight`` measures its clock offset against) and
-   redraw the live view.
+   the peer tracker's view of real outages (``protocol/peers.py``: ``peers`` and its
+   counters, events under ``local/peer`` and ``local/transport``), and a time stamp
+   peers' ``pfleet preflight`` measures its clock offset against) and redraw the view.
 
 SIGINT/SIGTERM stop the loop; the session and the log are closed within 2 s. The
 mission clock (dropout schedule ``start``) starts when this process starts.
@@ -34,6 +35,7 @@ from basestation.monitor import Monitor
 from basestation.tracker import CommandTracker
 from basestation.view import ViewInput, render
 from protocol import Health, Keys, LinkCommand, Message
+from protocol.peers import PeerWatch
 
 LOOP_S = 0.05
 VIEW_S = 1.0
@@ -97,11 +99,16 @@ class BaseStation:
         self.health_pub: Any = None
         self.external: dict[str, tuple[float, float, dict[str, Any], str]] = {}
         self.events: list[str] = []
+        self.peers = PeerWatch("base", keys, lambda name, data, t_ns: self.log.write(
+            f"local/{name}", data, log_time_ns=t_ns))  # real outages: protocol/peers.py
 
     def handle(self, item: Any, now: float) -> None:
         """One inbox item: record it and fold it into the picture."""
-        from protocol.inbox import LivelinessEvent
+        from protocol.inbox import LivelinessEvent, TransportChange
 
+        self.peers.on_item(item, int(now * 1e9))
+        if isinstance(item, TransportChange):
+            return
         if isinstance(item, LivelinessEvent):
             self.log.write("local/liveliness", {"key": item.key, "alive": item.alive},
                            log_time_ns=item.recv_time_ns)
@@ -164,7 +171,9 @@ class BaseStation:
         """The base station's Health: what it has heard, counted by the inbox."""
         if self.health_pub is None:
             self.health_pub = self.mesh.publisher(self.keys.health("base"))
-        msg = Health(process="base", role="base", time=now, counters=self.inbox.counters())
+        counters, peers = self.peers.health(int(now * 1e9))
+        msg = Health(process="base", role="base", time=now,
+                     counters={**self.inbox.counters(), **counters}, peers=peers)
         with contextlib.suppress(Exception):  # telemetry: the next one follows in 1 s
             self.log.write(self.keys.health("base"), self.health_pub.put(msg))
 
@@ -229,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
         mesh.declare_token(keys.liveliness("base", "base"))
         mesh.subscribe(keys.everything(), inbox)
         mesh.watch_liveliness(keys.liveliness(), inbox)
+        mesh.watch_transports(inbox)
         base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every)
         log.write("local/base", {"event": "start", "t0": t0, "mission": mission.name,
                                  "dropouts": [list(map(str, (d.start, d.duration)))

@@ -317,7 +317,9 @@ def test_a_one_way_cut(runs, variant) -> None:
     rev = [o for o in real if o["link"] == "a2>a1"]
     # a2 stops hearing a1 at the cut ...
     assert len(fwd) == 1 and c - 0.5 <= fwd[0]["start"] <= c + 0.1, (variant, real)
-    assert r <= fwd[0]["end"] <= r + HEAL_BUDGET_S + 0.5, (variant, real)
+    # back after the return; a 6 s cut is just over the 3 s lease, where healing is
+    # slower than after 20 s (measured 0.4-0.9 s here; docs/reconnect.md): 2 s bound
+    assert r <= fwd[0]["end"] <= r + 2.0, (variant, real)
     # ... and a1 loses a2 too, but not before the cut, nor longer (TCP needs both ways)
     assert all(o["start"] >= c - 0.5 and o["end"] is not None and o["end"] <= fwd[0]["end"]
                + 0.5 for o in rev), (variant, real)

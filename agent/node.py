@@ -162,9 +162,12 @@ class AgentNode:
             local_topic(self.id, name), data, t_ns))
 
     # ------------------------------------------------------------------ plumbing
-    def _record(self, topic: str, payload: Message | bytes | dict, t_ns: int) -> None:
+    def _record(self, topic: str, payload: Message | bytes | dict, t_ns: int,
+                arrived_ns: int | None = None) -> None:
+        """Log one record at ``t_ns`` (what the core got); a received message also keeps
+        its arrival time (Zenoh callback) as the record's publish time."""
         if self._log is not None:
-            self._log.write(topic, payload, log_time_ns=t_ns)
+            self._log.write(topic, payload, log_time_ns=t_ns, publish_time_ns=arrived_ns)
 
     def _publish(self, key: str, msg: Message, t_ns: int, command: bool = False) -> None:
         pub = self._pubs.get(key)
@@ -215,11 +218,11 @@ class AgentNode:
             self._reject(item, t_ns)
             return
         if isinstance(msg, VehicleCommand):
-            self._record(item.key, item.payload, t_ns)
+            self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self._vehicle_command(msg, t_ns)
             return
         if isinstance(msg, Mission):
-            self._record(item.key, item.payload, t_ns)
+            self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self.counters.inc("commands.mission")
             self._ack(msg.mission_id, True, f"mission {msg.mission_id} v{msg.version} noted",
                       t_ns)
@@ -229,7 +232,7 @@ class AgentNode:
             return
         if self.core is None:
             return  # a target consumes nothing else
-        self._record(item.key, item.payload, t_ns)
+        self._record(item.key, item.payload, t_ns, item.recv_time_ns)
         fed = feed(self.core, self.keys, item.key, msg, t)
         if fed.verdict is not None:
             kind = _kind_of(msg)
@@ -261,7 +264,7 @@ class AgentNode:
         if self.core is None:
             result = (True, "target: no link emulator (ignored)")
         else:
-            self._record(item.key, item.payload, t_ns)
+            self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             feed(self.core, self.keys, item.key, msg, t_ns / 1e9)
             spec = msg.spec
             result = (True, f"{msg.action} {spec['model']} on {','.join(spec['links'])}")

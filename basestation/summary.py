@@ -20,9 +20,11 @@ be checked against (and regenerated from) the logs:
 * real outages (``real_outages``), beside those commanded windows: per directed link
   ``sender>receiver``, every time the receiving agent heard nothing at all from the
   sender for :data:`protocol.peers.SILENT_AFTER_S` (its log records every message it
-  took off the mesh, so an emulated dropout, which drops after receipt, never shows
-  here): ``start`` = last message before, ``end`` = first message after (None: still
-  out at the end of the receiver's log, kept only when it began 5 s before that end).
+  took off the mesh, with its arrival time as the record's publish time, so a stalled
+  main loop does not fake or shift an outage, and an emulated dropout, which drops
+  after receipt, never shows here): ``start`` = last arrival before, ``end`` = first
+  after (None: still out at the end of the receiver's log, kept only when it began 5 s
+  before that end).
 """
 
 from __future__ import annotations
@@ -119,8 +121,8 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
                 info = keys.parse(r.topic)
                 last_t = r.log_time_ns / 1e9
                 if m is not None and info is not None and info.kind in SENDER_KINDS \
-                        and info.owner != a:
-                    heard.append((last_t, info.owner))
+                        and info.owner != a:  # publish time: its arrival (agent/node.py)
+                    heard.append((r.publish_time_ns / 1e9, info.owner))
                 if isinstance(m, Estimate) and m.agent == a:
                     p = _interp(times, pts, m.time)
                     if p is not None:

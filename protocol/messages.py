@@ -359,19 +359,14 @@ class Health(Message):
         self._set("counters", c.counters("counters", self.counters))
         self._set("step_overruns", c.integer("step_overruns", self.step_overruns, lo=0))
         self._set("mavlink_age", c.opt_real("mavlink_age", self.mavlink_age, lo=0.0))
-        f = c.plain_dict("filters", self.filters)
-        for k, v in f.items():
-            c.ident("filters key", k)
-            if not isinstance(v, dict):
-                raise MessageError(f"filters.{k}: expected a map")
-        self._set("filters", f)
+        for name in ("filters", "peers"):  # id -> plain map
+            d = c.plain_dict(name, getattr(self, name))
+            for k, v in d.items():
+                c.ident(f"{name} key", k)
+                if not isinstance(v, dict):
+                    raise MessageError(f"{name}.{k}: expected a map")
+            self._set(name, d)
         self._set("sensor", c.plain_dict("sensor", self.sensor))
-        p = c.plain_dict("peers", self.peers)
-        for k, v in p.items():
-            c.ident("peers key", k)
-            if not isinstance(v, dict):
-                raise MessageError(f"peers.{k}: expected a map")
-        self._set("peers", p)
 
 
 #: wire type name -> class

@@ -44,7 +44,7 @@ SENDER_KINDS = frozenset({"state", "bearing", "ack", "health", "particles", "til
                           "estimate"})
 #: local record topics (``local/{id}/<name>``)
 LOCAL_PEER = "peer"  # PeerEvent.as_record()
-LOCAL_TRANSPORT = "transport"  # {"zid", "opened", "whatami"}
+LOCAL_TRANSPORT = "transport"  # {"zid", "opened", "whatami", "at": Unix s of the event}
 
 
 @dataclass(frozen=True)
@@ -230,15 +230,17 @@ class PeerWatch:
         t = t_ns / 1e9
         if isinstance(item, Received):
             info = self.keys.parse(item.key) if item.message is not None else None
-            if info is not None and info.kind in SENDER_KINDS:
-                self._emit(self.tracker.heard(info.owner, t), t_ns)
+            if info is not None and info.kind in SENDER_KINDS:  # heard when it arrived
+                self._emit(self.tracker.heard(info.owner, min(t, item.recv_time_ns / 1e9)),
+                           t_ns)
         elif isinstance(item, LivelinessEvent):
             if item.info is not None:
                 self._emit(self.tracker.liveliness(item.info.owner, item.alive, t), t_ns)
         elif isinstance(item, TransportChange):
             self.tracker.transport(item.zid, item.opened, t)
             self._record(LOCAL_TRANSPORT, {"zid": item.zid, "opened": item.opened,
-                                           "whatami": item.whatami}, t_ns)
+                                           "whatami": item.whatami,
+                                           "at": item.recv_time_ns / 1e9}, t_ns)
 
     def health(self, t_ns: int) -> tuple[dict[str, int], dict[str, dict[str, Any]]]:
         """Tick, then (counters, peers map) for the Health message."""

@@ -4,25 +4,37 @@ Every Zenoh config pfleet builds goes through :func:`protocol.mesh.make_config`,
 calls :func:`apply_reconnect`; the shipped ``deploy/zenoh/*.json5`` carry the same values
 literally (``tests/test_reconnect.py`` checks both). The settings (Zenoh 1.10 keys):
 
-``connect/retry``                 ``period_init_ms`` 200, ``period_max_ms`` 500,
+``connect/retry``                 ``period_init_ms`` 200, ``period_max_ms`` 300,
                                   ``period_increase_factor`` 1.5. Zenoh's default
                                   (1000 / 4000 / 2) leaves a returning boat unheard for
-                                  2.6-3.0 s; tuned, the session is back in ~0.06 s. The
-                                  first period is also the timeout of one connect try.
+                                  2.6-3.0 s; 200 / 500 / 1.5 brought it to ~0.06 s in the
+                                  issue's measurement, but leaves a worst case of 0.5 s +
+                                  the handshake (the next attempt may be 0.5 s away), over
+                                  the 0.5 s budget; 300 keeps the worst case inside it.
 ``transport/link/tx/lease``       3000 ms (default 10000): a peer that sends nothing for
                                   this long is declared gone (its liveliness tokens
                                   vanish) and reconnected by the retry above.
 ``transport/link/tx/keep_alive``  4 (default): a keep-alive every lease / 4 = 750 ms on
                                   an otherwise idle link.
+``transport/unicast/open_timeout`` 1000 ms (default 10000): how long one connection
+                                  attempt may take. When the radio is out of range the
+                                  peer's packets just vanish, so an attempt hangs (TCP
+                                  resends its SYN after 1, 3, 7 s) until this timeout; the
+                                  next attempt only starts after it. With the default a
+                                  returning peer can wait seconds for the next SYN
+                                  (measured up to 1.5 s on the lab, 3.5 s possible).
 
 Trade-off (deploy/README.md, "Reconnection"): a shorter retry period costs connect
-attempts to an absent peer (2 per second per endpoint, one TCP SYN each: ~0.5 KB/s for
-a four-host fleet; no TLS handshake until TCP connects); a shorter lease turns a radio
+attempts to an absent peer (with our own radio off they fail locally, sending nothing;
+to a silent peer each attempt is one TCP SYN, at most one per 1.3 s per endpoint with
+the open timeout below; no TLS handshake until TCP connects); a shorter lease turns a radio
 gap longer than 3 s into a "peer gone" event and a new session (handshake, TLS included,
 re-declared subscribers and tokens; what was queued for that peer is lost), and an
 outage shorter than the lease heals only when TCP retransmits (its back-off), so it can
 cost up to about the lease on return. 3 s is the middle: a WiFi roam or a hull shadow of
-a second or two keeps the session; a boat out of range is seen gone within 3-4 s.
+a second or two keeps the session; a boat out of range is seen gone within 3-4 s. A
+shorter open timeout retries a silent peer sooner but fails a handshake slower than it
+(TCP + TLS + Zenoh's own: about 5 round trips, so 1 s tolerates 200 ms round trips).
 
 Rule for a config file: a key the file does not set (or sets to Zenoh's own default)
 gets the tuned value; a file that sets another value keeps it.
@@ -34,20 +46,24 @@ import json
 from typing import Any, Protocol
 
 #: connect retry (ms, factor): ``connect/retry``
-CONNECT_RETRY: dict[str, Any] = {"period_init_ms": 200, "period_max_ms": 500,
+CONNECT_RETRY: dict[str, Any] = {"period_init_ms": 200, "period_max_ms": 300,
                                  "period_increase_factor": 1.5}
 #: link lease (ms) and keep-alives per lease: ``transport/link/tx/{lease,keep_alive}``
 LEASE_MS = 3000
 KEEP_ALIVE = 4
+#: one connection attempt at most (ms): ``transport/unicast/open_timeout``
+OPEN_TIMEOUT_MS = 1000
 #: Zenoh 1.10's own defaults (a file value equal to these counts as "not set")
 ZENOH_DEFAULT_LEASE_MS = 10000
 ZENOH_DEFAULT_KEEP_ALIVE = 4
+ZENOH_DEFAULT_OPEN_TIMEOUT_MS = 10000
 
 #: (config path, tuned value, Zenoh's default or None when the key is unset by default)
 SETTINGS: tuple[tuple[str, Any, Any], ...] = (
     ("connect/retry", CONNECT_RETRY, None),
     ("transport/link/tx/lease", LEASE_MS, ZENOH_DEFAULT_LEASE_MS),
     ("transport/link/tx/keep_alive", KEEP_ALIVE, ZENOH_DEFAULT_KEEP_ALIVE),
+    ("transport/unicast/open_timeout", OPEN_TIMEOUT_MS, ZENOH_DEFAULT_OPEN_TIMEOUT_MS),
 )
 
 
@@ -74,5 +90,5 @@ def apply_reconnect(conf: _Config) -> _Config:
 
 
 def tuned(conf: _Config) -> dict[str, Any]:
-    """The three settings as ``conf`` has them (for checks and preflight)."""
+    """The tuned settings as ``conf`` has them (for checks and preflight)."""
     return {path: json.loads(conf.get_json(path)) for path, _, _ in SETTINGS}

@@ -4,7 +4,12 @@ Only the namespaces' own addresses (10.231.<net>.0/24, made here and nowhere els
 used; the bridge has no address, so nothing crosses into the host's own network.
 Needs root and iproute2; :func:`unavailable_reason` says why a lab can't be built.
 
-Radio outages: :meth:`NetnsLab.cut` takes directed links ``(sender, receiver)`` down,
+Radio outages, two kinds:
+
+* :meth:`NetnsLab.radio_off` / :meth:`NetnsLab.radio_on`: a host's own interface goes
+  down (its radio lost the network: its connection attempts fail at once, the others'
+  packets to it vanish) and comes back up with its address;
+* :meth:`NetnsLab.cut` takes directed links ``(sender, receiver)`` down,
 :meth:`NetnsLab.restore` brings them back. A directed link is cut by an nftables rule in
 the receiver's namespace dropping every IPv4 packet from the sender (silently, as a
 radio out of range: the sender's packets just vanish); a one-way cut leaves the other
@@ -15,6 +20,7 @@ direction's packets flowing. Needs ``nft`` (Debian package ``nftables``, which
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -122,6 +128,16 @@ class NetnsLab:
             subprocess.run(["ip", "netns", "exec", self.ns[r], "nft", "-f", "-"],
                            input=ruleset, check=True, capture_output=True, text=True)
 
+    def radio_off(self, hosts: Iterable[str]) -> None:
+        """Take each host's interface down (all its links, both directions)."""
+        for h in hosts:
+            _ip("-n", self.ns[h], "link", "set", "eth0", "down")
+
+    def radio_on(self, hosts: Iterable[str]) -> None:
+        """Bring each host's interface back up (its address and route return with it)."""
+        for h in hosts:
+            _ip("-n", self.ns[h], "link", "set", "eth0", "up")
+
     def cut(self, links: Iterable[tuple[str, str]]) -> None:
         """Take the directed links ``(sender, receiver)`` down (all at once per receiver)."""
         links = [(s, r) for s, r in links]
@@ -148,6 +164,17 @@ class NetnsLab:
         for h in self.hosts:
             self.tear_down_host(h)
         _ip("link", "del", self.bridge, check=False)
+
+
+def deploy_vehicle_config(vid: str, num_particles: int = 2000) -> str:
+    """The shipped ``deploy/config/<vid>.toml`` with the lab's edits: the autopilot on the
+    namespace's own ``udpin:127.0.0.1:14550`` (what mavlink-router would feed) and
+    ``num_particles``."""
+    text = (_ROOT / "deploy" / "config" / f"{vid}.toml").read_text()
+    text, n = re.subn(r"^endpoint = .*$", 'endpoint = "udpin:127.0.0.1:14550"', text,
+                      flags=re.M)
+    assert n == 1
+    return text.replace("num_particles = 2000", f"num_particles = {num_particles}")
 
 
 class Procs:

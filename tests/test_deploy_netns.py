@@ -39,7 +39,13 @@ from pathlib import Path
 
 import pytest
 
-from tests.netns_lab import NetnsLab, Procs, read_records, unavailable_reason
+from tests.netns_lab import (
+    NetnsLab,
+    Procs,
+    deploy_vehicle_config,
+    read_records,
+    unavailable_reason,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -61,14 +67,6 @@ def _zenoh_config(lab: NetnsLab) -> str:
         text = text.replace(f'"tcp/{ref}:', f'"tcp/{lab.address[host]}:')
     assert "192.168.50." not in text.split("{", 1)[1], "every reference address replaced"
     return text
-
-
-def _vehicle_config(vid: str) -> str:
-    text = (DEPLOY / "config" / f"{vid}.toml").read_text()
-    text, n = re.subn(r"^endpoint = .*$", 'endpoint = "udpin:127.0.0.1:14550"', text,
-                      flags=re.M)
-    assert n == 1
-    return text.replace("num_particles = 2000", f"num_particles = {NUM_PARTICLES}")
 
 
 def _mission() -> str:
@@ -132,7 +130,7 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
             (tmp_path / "zenoh.json5").write_text(_zenoh_config(lab))
             (tmp_path / "mission.toml").write_text(mission_text)
             for vid in ("t", *AGENTS):
-                (tmp_path / f"{vid}.toml").write_text(_vehicle_config(vid))
+                (tmp_path / f"{vid}.toml").write_text(deploy_vehicle_config(vid, NUM_PARTICLES))
                 v = mission.vehicle(vid)
                 lat, lon = (float(x) for x in frame.to_latlon(*v.start))
                 procs.start(f"sim-{vid}", vid, [

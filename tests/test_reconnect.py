@@ -21,12 +21,20 @@ import pytest
 import zenoh
 
 from protocol.mesh import make_config
-from protocol.reconnect import CONNECT_RETRY, KEEP_ALIVE, LEASE_MS, peer_lost_within_s, tuned
+from protocol.reconnect import (
+    CONNECT_RETRY,
+    KEEP_ALIVE,
+    LEASE_MS,
+    OPEN_TIMEOUT_MS,
+    peer_lost_within_s,
+    tuned,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "deploy" / "zenoh").glob("*.json5"))
 WANT = {"connect/retry": CONNECT_RETRY, "transport/link/tx/lease": LEASE_MS,
-        "transport/link/tx/keep_alive": KEEP_ALIVE}
+        "transport/link/tx/keep_alive": KEEP_ALIVE,
+        "transport/unicast/open_timeout": OPEN_TIMEOUT_MS}
 
 
 def _free_port() -> int:
@@ -36,9 +44,12 @@ def _free_port() -> int:
 
 
 def test_the_tuning_is_what_the_issue_measured() -> None:
-    assert CONNECT_RETRY == {"period_init_ms": 200, "period_max_ms": 500,
+    # the issue's 200 / 500 / 1.5 with the maximum period cut to 300 ms, so that the next
+    # attempt plus a handshake fits the 0.5 s heal budget (protocol/reconnect.py)
+    assert CONNECT_RETRY == {"period_init_ms": 200, "period_max_ms": 300,
                              "period_increase_factor": 1.5}
     assert LEASE_MS < 10_000 and KEEP_ALIVE >= 3  # shorter than Zenoh's default lease
+    assert 500 <= OPEN_TIMEOUT_MS < 10_000  # bounded, yet long enough for a TLS handshake
     assert peer_lost_within_s() == pytest.approx(3.75)
 
 
@@ -111,7 +122,7 @@ def test_a_returning_peer_is_reconnected_within_the_retry_period() -> None:
                 time.sleep(0.01)
             assert len(opened) == 2, "b did not reconnect"
             heal = opened[1] - back
-    # 0.5 s retry period + handshake; the default (up to 4 s) fails this; 2-core CI slack
+    # 0.3 s retry period + handshake; the default (3.5 s here) fails this; 2-core CI slack
     assert heal < 1.0, heal
 
 

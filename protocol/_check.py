@@ -206,3 +206,14 @@ def counters(name: str, v: Any) -> dict[str, int]:
     for k, c in v.items():
         out[text(f"{name} key", k, 256)] = integer(f"{name}.{k}", c, lo=0)
     return out
+
+
+def blob(name: str, v: Any, max_len: int) -> bytes:
+    """A byte string (msgpack bin) of at most ``max_len`` bytes."""
+    if isinstance(v, (bytearray, memoryview)):
+        v = bytes(v)
+    if not isinstance(v, bytes):
+        raise MessageError(f"{name}: expected bin, got {type(v).__name__}")
+    if len(v) > max_len:
+        raise MessageError(f"{name}: {len(v)} bytes > {max_len}")
+    return v

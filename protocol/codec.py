@@ -16,13 +16,20 @@ import msgpack
 import numpy as np
 
 from .errors import MessageError
-from .limits import MAX_PAYLOAD_BYTES
+from .limits import (
+    MAX_ARRAY_LEN,
+    MAX_BIN_BYTES,
+    MAX_MAP_LEN,
+    MAX_PAYLOAD_BYTES,
+    MAX_STR_BYTES,
+)
 from .messages import MESSAGE_TYPES, Message
+from .scan import scan
 
 #: Schema version written by ``encode``.
-SCHEMA_VERSION = 1
-#: Schema versions ``decode`` accepts.
-SUPPORTED_VERSIONS = frozenset({1})
+SCHEMA_VERSION = 2
+#: Schema versions ``decode`` accepts (v2 adds the signed-command fields; README.md).
+SUPPORTED_VERSIONS = frozenset({1, 2})
 _DTYPES = {"<f4": 4, "<u4": 4}
 _FIELDS = {cls: dataclasses.fields(cls) for cls in MESSAGE_TYPES.values()}  # type: ignore[arg-type]
 
@@ -108,6 +115,25 @@ def _names(t: type | tuple[type, ...]) -> str:
     return "/".join(getattr(x, "TYPE", x.__name__) for x in ts)
 
 
+def unpack(data: bytes | bytearray | memoryview) -> Any:
+    """msgpack bytes to plain objects, within :mod:`protocol.limits` (MessageError if not).
+
+    :func:`protocol.scan.scan` bounds the structure first (object count, depth, every
+    container's length), then msgpack's own per-container limits apply as well.
+    """
+    data = bytes(data)
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise MessageError(f"payload of {len(data)} bytes > {MAX_PAYLOAD_BYTES}")
+    scan(data)
+    try:
+        return msgpack.unpackb(
+            data, raw=False, use_list=True, strict_map_key=True, max_bin_len=MAX_BIN_BYTES,
+            max_str_len=MAX_STR_BYTES, max_array_len=MAX_ARRAY_LEN, max_map_len=MAX_MAP_LEN,
+            max_ext_len=0)
+    except Exception as e:  # msgpack raises many types for garbage
+        raise MessageError(f"not msgpack: {type(e).__name__}: {e!s:.80}") from e
+
+
 def decode(
     data: bytes | bytearray | memoryview, expected_type: type | tuple[type, ...] | None = None
 ) -> Message:
@@ -120,10 +146,7 @@ def decode(
         raise MessageError(f"payload must be bytes, got {type(data).__name__}")
     if len(data) > MAX_PAYLOAD_BYTES:
         raise MessageError(f"payload of {len(data)} bytes > {MAX_PAYLOAD_BYTES}")
-    try:
-        d = msgpack.unpackb(bytes(data), raw=False, use_list=True, strict_map_key=True)
-    except Exception as e:  # msgpack raises many types for garbage
-        raise MessageError(f"not msgpack: {type(e).__name__}: {e!s:.80}") from e
+    d = unpack(data)
     try:
         return from_wire(d, expected_type)
     except MessageError:

@@ -12,7 +12,16 @@ from collections import deque
 from dataclasses import dataclass
 
 from .keys import KeyInfo
-from .messages import Message
+from .limits import MAX_PAYLOAD_BYTES
+from .messages import LinkCommand, Message, Mission, VehicleCommand
+
+#: Message types queued apart from telemetry and gossip (a flood cannot evict them).
+COMMAND_TYPES = (VehicleCommand, LinkCommand, Mission)
+#: A rejected payload is kept (``keep_rejected``) only up to this many bytes.
+KEEP_REJECTED_BYTES = 1024
+#: Default byte budget of the telemetry/gossip queue and of the command queue.
+DEFAULT_MAX_BYTES = 4 * MAX_PAYLOAD_BYTES
+DEFAULT_COMMAND_BYTES = 2 * MAX_PAYLOAD_BYTES
 
 
 @dataclass(frozen=True)
@@ -50,30 +59,76 @@ class TransportChange:
     whatami: str = ""
 
 
+class _Queue:
+    """A FIFO bounded by item count and by payload bytes; drops the oldest when full."""
+
+    def __init__(self, maxlen: int, max_bytes: int) -> None:
+        self.q: deque[Received | LivelinessEvent] = deque()
+        self.maxlen, self.max_bytes = maxlen, max_bytes
+        self.bytes = 0
+
+    def push(self, item: Received | LivelinessEvent) -> int:
+        """Append ``item``; returns how many old items were dropped to make room."""
+        size = _size(item)
+        dropped = 0
+        while self.q and (len(self.q) >= self.maxlen or self.bytes + size > self.max_bytes):
+            self.bytes -= _size(self.q.popleft())
+            dropped += 1
+        self.q.append(item)
+        self.bytes += size
+        return dropped
+
+    def pop(self) -> Received | LivelinessEvent:
+        item = self.q.popleft()
+        self.bytes -= _size(item)
+        return item
+
+
+def _size(item: Received | LivelinessEvent) -> int:
+    return len(item.payload) if isinstance(item, Received) else 0
+
+
 class Inbox:
-    """Bounded FIFO; when full the oldest item is dropped (and counted as ``overflow``).
+    """Two bounded FIFOs: commands (Mission, VehicleCommand, LinkCommand) and the rest.
+
+    Each is bounded by item count and by payload bytes; when one is full its oldest
+    item is dropped (counted as ``overflow``, or ``overflow.commands``), so a flood of
+    gossip never evicts a queued command. Commands are handed out first.
 
     Counters: ``received.<kind>`` (accepted), ``rejected.<kind>`` (bad messages),
-    ``overflow``, ``liveliness``, ``transport``; ``last_error`` is the latest rejection reason.
+    ``overflow``, ``overflow.commands``, ``liveliness``, ``transport``; ``last_error`` is
+    the latest rejection reason. A rejected payload is kept (``keep_rejected``) truncated
+    to ``KEEP_REJECTED_BYTES``.
     """
 
-    def __init__(self, maxlen: int = 10_000, keep_rejected: bool = False) -> None:
-        self._q: deque[Received | LivelinessEvent] = deque()
-        self._maxlen = maxlen
+    def __init__(self, maxlen: int = 10_000, keep_rejected: bool = False,
+                 max_bytes: int = DEFAULT_MAX_BYTES, command_maxlen: int = 1024,
+                 command_max_bytes: int = DEFAULT_COMMAND_BYTES) -> None:
+        self._main = _Queue(maxlen, max_bytes)
+        self._cmds = _Queue(command_maxlen, command_max_bytes)
         self.keep_rejected = keep_rejected
         self._cond = threading.Condition()
         self._counters: dict[str, int] = {}
         self.last_error: str | None = None
 
-    def _count(self, name: str) -> None:
-        self._counters[name] = self._counters.get(name, 0) + 1
+    def _count(self, name: str, n: int = 1) -> None:
+        self._counters[name] = self._counters.get(name, 0) + n
 
     def _push(self, item: Received | LivelinessEvent) -> None:
-        if len(self._q) >= self._maxlen:
-            self._q.popleft()
-            self._count("overflow")
-        self._q.append(item)
+        is_cmd = isinstance(item, Received) and isinstance(item.message, COMMAND_TYPES)
+        dropped = (self._cmds if is_cmd else self._main).push(item)
+        if dropped:
+            self._count("overflow.commands" if is_cmd else "overflow", dropped)
         self._cond.notify()
+
+    def _pop(self) -> Received | LivelinessEvent:
+        return self._cmds.pop() if self._cmds.q else self._main.pop()
+
+    @property
+    def queued_bytes(self) -> int:
+        """Payload bytes currently queued (both queues)."""
+        with self._cond:
+            return self._main.bytes + self._cmds.bytes
 
     def accept(self, kind: str, item: Received | LivelinessEvent) -> None:
         """Enqueue a valid item (called from Zenoh threads)."""
@@ -87,29 +142,36 @@ class Inbox:
             self._count(f"rejected.{kind}")
             self.last_error = f"{key}: {error}"
             if self.keep_rejected:
-                self._push(Received(key, payload, None, time.time_ns(), error))
+                kept = payload[:KEEP_REJECTED_BYTES]
+                if len(kept) < len(payload):
+                    error = f"{error} [payload of {len(payload)} bytes, kept {len(kept)}]"
+                self._push(Received(key, kept, None, time.time_ns(), error))
 
     def drain(self, max_items: int | None = None) -> list[Received | LivelinessEvent]:
         """Take everything queued (or at most ``max_items``), oldest first; never blocks."""
         with self._cond:
-            n = len(self._q) if max_items is None else min(max_items, len(self._q))
-            return [self._q.popleft() for _ in range(n)]
+            total = len(self._main.q) + len(self._cmds.q)
+            n = total if max_items is None else min(max_items, total)
+            return [self._pop() for _ in range(n)]
 
     def get(self, timeout: float | None = None) -> Received | LivelinessEvent | None:
         """The oldest item, waiting up to ``timeout`` s (None: forever); None on timeout."""
         with self._cond:
-            if not self._cond.wait_for(lambda: bool(self._q), timeout):
+            if not self._cond.wait_for(self._any, timeout):
                 return None
-            return self._q.popleft()
+            return self._pop()
 
     def wait(self, timeout: float | None = None) -> bool:
         """Wait until something is queued; True if so."""
         with self._cond:
-            return self._cond.wait_for(lambda: bool(self._q), timeout)
+            return self._cond.wait_for(self._any, timeout)
+
+    def _any(self) -> bool:
+        return bool(self._main.q or self._cmds.q)
 
     def __len__(self) -> int:
         with self._cond:
-            return len(self._q)
+            return len(self._main.q) + len(self._cmds.q)
 
     def counters(self) -> dict[str, int]:
         """A snapshot of the counters."""

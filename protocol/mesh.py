@@ -25,6 +25,7 @@ from .codec import decode, encode
 from .errors import MessageError
 from .inbox import Inbox, LivelinessEvent, Received, TransportChange
 from .keys import Keys
+from .mesh_security import harden
 from .messages import Message
 from .reconnect import apply_reconnect
 
@@ -92,7 +93,7 @@ def make_config(spec: Mapping[str, Any] | str | os.PathLike | zenoh.Config | Non
                 raise MeshConfigError(f"zenoh.{name}: expected true/false")
             conf.insert_json5(path, json.dumps(spec[name]))
     apply_reconnect(conf)
-    return conf
+    return harden(conf)
 
 
 class MeshPublisher:

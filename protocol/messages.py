@@ -33,6 +33,20 @@ COMMAND_KINDS = ("goto", "station_keep", "waypoints", "stop", "mode", "arm")
 LINK_ACTIONS = ("apply", "clear")
 
 
+#: Largest certificate (DER) a signed message may carry, bytes.
+MAX_CERT_BYTES = 4096
+
+
+def _check_auth(m: Any) -> None:
+    """The authentication fields of a command (protocol/README.md, "Signed commands")."""
+    m._set("issuer", "" if m.issuer == "" else c.ident("issuer", m.issuer))
+    m._set("issued", c.real("issued", m.issued))
+    m._set("seq", c.integer("seq", m.seq, 0, 2**63 - 1))
+    m._set("expires", c.real("expires", m.expires))
+    m._set("cert", c.blob("cert", m.cert, MAX_CERT_BYTES))
+    m._set("sig", c.blob("sig", m.sig, 64))
+
+
 def _bulk(dtype: str) -> Any:
     """Field marker: a bulk array sent as typed little-endian binary."""
     return field(metadata={"bulk": dtype})
@@ -232,11 +246,19 @@ class Mission(Message):
     mission_id: str
     version: int
     document: dict = field(default_factory=dict)
+    # signed commands (schema v2; all empty/zero = unsigned): protocol/README.md
+    issuer: str = ""  # id of the issuing identity (its certificate's CN)
+    issued: float = 0.0  # issue time, Unix s on the issuer's clock
+    seq: int = 0  # per-issuer sequence, strictly increasing across restarts
+    expires: float = 0.0  # not valid after this Unix time
+    cert: bytes = b""  # the issuer's certificate (DER), issued by the fleet CA
+    sig: bytes = b""  # Ed25519 signature (protocol/auth.py)
 
     def __post_init__(self) -> None:
         self._set("mission_id", c.ident("mission_id", self.mission_id))
         self._set("version", c.integer("version", self.version, lo=0))
         self._set("document", c.plain_dict("document", self.document))
+        _check_auth(self)
 
 
 def _check_command_params(kind: str, p: dict) -> None:
@@ -288,6 +310,13 @@ class VehicleCommand(Message):
     target: str  # vehicle id
     kind: str
     params: dict = field(default_factory=dict)
+    # signed commands (schema v2; all empty/zero = unsigned): protocol/README.md
+    issuer: str = ""  # id of the issuing identity (its certificate's CN)
+    issued: float = 0.0  # issue time, Unix s on the issuer's clock
+    seq: int = 0  # per-issuer sequence, strictly increasing across restarts
+    expires: float = 0.0  # not valid after this Unix time
+    cert: bytes = b""  # the issuer's certificate (DER), issued by the fleet CA
+    sig: bytes = b""  # Ed25519 signature (protocol/auth.py)
 
     def __post_init__(self) -> None:
         self._set("command_id", c.ident("command_id", self.command_id))
@@ -295,6 +324,7 @@ class VehicleCommand(Message):
         self._set("kind", c.choice("kind", self.kind, COMMAND_KINDS))
         self._set("params", c.plain_dict("params", self.params))
         _check_command_params(self.kind, self.params)
+        _check_auth(self)
 
 
 @dataclass(frozen=True, eq=False)
@@ -310,6 +340,13 @@ class LinkCommand(Message):
     command_id: str
     spec: dict
     action: str = "apply"
+    # signed commands (schema v2; all empty/zero = unsigned): protocol/README.md
+    issuer: str = ""  # id of the issuing identity (its certificate's CN)
+    issued: float = 0.0  # issue time, Unix s on the issuer's clock
+    seq: int = 0  # per-issuer sequence, strictly increasing across restarts
+    expires: float = 0.0  # not valid after this Unix time
+    cert: bytes = b""  # the issuer's certificate (DER), issued by the fleet CA
+    sig: bytes = b""  # Ed25519 signature (protocol/auth.py)
 
     def __post_init__(self) -> None:
         self._set("command_id", c.ident("command_id", self.command_id))
@@ -318,6 +355,7 @@ class LinkCommand(Message):
         if self.action == "clear" and isinstance(spec, dict) and "model" not in spec:
             spec = {**spec, "model": "dropout"}
         self._set("spec", validate_link_spec(spec))
+        _check_auth(self)
 
 
 @dataclass(frozen=True, eq=False)
@@ -329,12 +367,21 @@ class CommandAck(Message):
     sender: str  # who acknowledges
     ok: bool
     detail: str = ""
+    # schema v2: why a command was refused (protocol/README.md), and the ack's signature
+    reason: str = ""  # "" (accepted or not a security refusal) or a refusal code
+    time: float = 0.0  # when acknowledged, Unix s on the sender's clock
+    cert: bytes = b""  # the acknowledging vehicle's certificate (DER)
+    sig: bytes = b""  # Ed25519 signature (protocol/auth.py)
 
     def __post_init__(self) -> None:
         self._set("command_id", c.ident("command_id", self.command_id))
         self._set("sender", c.ident("sender", self.sender))
         self._set("ok", c.boolean("ok", self.ok))
         self._set("detail", c.text("detail", self.detail))
+        self._set("reason", c.text("reason", self.reason, 32))
+        self._set("time", c.real("time", self.time))
+        self._set("cert", c.blob("cert", self.cert, MAX_CERT_BYTES))
+        self._set("sig", c.blob("sig", self.sig, 64))
 
 
 @dataclass(frozen=True, eq=False)
@@ -351,6 +398,7 @@ class Health(Message):
     filters: dict = field(default_factory=dict)  # filter name -> plain dict of its state
     sensor: dict = field(default_factory=dict)  # real DoA sensor: kind, link, latency
     peers: dict = field(default_factory=dict)  # peer id -> plain dict (protocol/peers.py)
+    insecure: bool = False  # schema v2: running without authentication (bench mode)
 
     def __post_init__(self) -> None:
         self._set("process", c.ident("process", self.process))
@@ -367,6 +415,7 @@ class Health(Message):
                     raise MessageError(f"{name}.{k}: expected a map")
             self._set(name, d)
         self._set("sensor", c.plain_dict("sensor", self.sensor))
+        self._set("insecure", c.boolean("insecure", self.insecure))
 
 
 #: wire type name -> class

@@ -51,7 +51,7 @@ def test_examples_cover_every_type():
 def test_particles_are_little_endian_float32_with_shape():
     msg = particle_subset(7)
     w = _wire(msg)
-    assert w["v"] == 1 and w["t"] == "particle_subset"
+    assert w["v"] == 2 and w["t"] == "particle_subset"
     arr = w["particles"]
     assert arr["dtype"] == "<f4" and arr["shape"] == [7, 2] and len(arr["data"]) == 7 * 2 * 4
     plain = np.frombuffer(arr["data"], dtype="<f4").reshape(7, 2)
@@ -97,7 +97,7 @@ def test_missing_required_field_rejected():
         decode(_pack(w))
 
 
-@pytest.mark.parametrize("version", [0, 2, 99, -1, "1", None, True, 1.0])
+@pytest.mark.parametrize("version", [0, 3, 99, -1, "1", None, True, 1.0])
 def test_wrong_version_rejected(version):
     w = to_wire(examples()[0])
     w["v"] = version

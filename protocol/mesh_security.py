@@ -1,0 +1,51 @@
+"""Security settings of a ``zenoh.Config``: size limits, mutual TLS, access control.
+
+* :func:`harden` caps what one Zenoh message may cost a receiver
+  (``transport.link.rx.max_message_size``, see :mod:`protocol.limits`) and turns off
+  Zenoh's shared-memory transport, which bypasses that cap between processes of one host.
+* :func:`use_tls` makes every endpoint ``tls/`` with mutual TLS against the fleet CA.
+
+The access-control document itself is built (pure) by :func:`protocol.acl.access_control`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from .limits import ZENOH_RX_MAX_MESSAGE_SIZE
+
+
+def harden(conf: Any) -> Any:
+    """Apply pfleet's receive limits to a ``zenoh.Config`` (in place; returned)."""
+    conf.insert_json5("transport/link/rx/max_message_size", str(ZENOH_RX_MAX_MESSAGE_SIZE))
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    return conf
+
+
+def tls_settings(ca: Path | str, cert: Path | str, key: Path | str) -> dict[str, Any]:
+    """The ``transport.link.tls`` table of a fleet member (mutual TLS, fleet CA)."""
+    return {"root_ca_certificate": str(ca), "listen_private_key": str(key),
+            "listen_certificate": str(cert), "connect_private_key": str(key),
+            "connect_certificate": str(cert), "enable_mtls": True,
+            "verify_name_on_connect": False}
+
+
+def tls_endpoint(endpoint: str) -> str:
+    """``tcp/host:port`` -> ``tls/host:port`` (other schemes unchanged)."""
+    return re.sub(r"^tcp/", "tls/", endpoint)
+
+
+def use_tls(conf: Any, ca: Path | str, cert: Path | str, key: Path | str) -> Any:
+    """Switch a ``zenoh.Config``'s endpoints to mutual TLS with the fleet CA (in place)."""
+    conf.insert_json5("transport/link/tls", json.dumps(tls_settings(ca, cert, key)))
+    for path in ("listen/endpoints", "connect/endpoints"):
+        eps = json.loads(conf.get_json(path))
+        if isinstance(eps, list):
+            eps = [tls_endpoint(e) for e in eps]
+        elif isinstance(eps, dict):  # per-mode lists
+            eps = {m: [tls_endpoint(e) for e in v] for m, v in eps.items()}
+        conf.insert_json5(path, json.dumps(eps))
+    return conf

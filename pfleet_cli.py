@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("sim.replay", "replay a recorded run through the agent core, with dropout"),
     "evaluate": ("sim.evaluate", "the paper's tables and figures for a set of runs"),
     "preflight": ("agent.preflight", "pre-launch checks for a vehicle's config"),
+    "keys": ("basestation.keys", "the fleet CA and identities: init, issue, list, acl"),
 }
 
 

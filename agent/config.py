@@ -72,6 +72,20 @@ class ZenohConfig:
 
 
 @dataclass(frozen=True)
+class SecurityConfig:
+    """``[security]``: the fleet identity (docs/security.md). Secure unless ``insecure``.
+
+    ``keys_dir`` holds ``ca.pem``, ``<id>.pem``, ``<id>.key`` and ``roster.json``
+    (``pfleet keys``); ``state_dir`` keeps the replay memory across restarts
+    (default: ``<run_dir>/../state``).
+    """
+
+    keys_dir: Path | None = None
+    state_dir: Path | None = None
+    insecure: bool = False
+
+
+@dataclass(frozen=True)
 class SensorConfig:
     """``[sensor]``: the DoA sensor (simulated from ground truth, a KrakenSDR, a network
     receiver, a driver class, or none)."""
@@ -119,6 +133,7 @@ class AgentConfig:
     datum: Datum
     area: Area
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
     prefix: str = "pfleet"
     sensor: SensorConfig = field(default_factory=SensorConfig)
     filters: tuple[FilterConfig, ...] = ()
@@ -308,6 +323,14 @@ def _zenoh(t: _Table, base: Path) -> ZenohConfig:
     return z
 
 
+def _security(t: _Table, base: Path) -> SecurityConfig:
+    s = SecurityConfig(keys_dir=t.path_("keys_dir", base, None),
+                       state_dir=t.path_("state_dir", base, None),
+                       insecure=t.bool("insecure", False))
+    t.done()
+    return s
+
+
 def _sensor(t: _Table, base_rate: float) -> SensorConfig:
     kind = t.str("kind", "simulated", choices=SENSOR_KINDS)
     s = SensorConfig(
@@ -422,6 +445,7 @@ def parse_config(data: Mapping[str, Any], base_dir: Path | str = ".") -> AgentCo
         datum=_datum(top.table("datum")),
         area=_area(top.table("area")),
         zenoh=_zenoh(top.table("zenoh", {}), base),
+        security=_security(top.table("security", {}), base),
         prefix=_prefix(top),
         sensor=sensor,
         filters=filters,

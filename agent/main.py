@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", required=True, metavar="FILE.toml", help="agent config file")
     ap.add_argument("--run-dir", default=None, help="override the config's run_dir")
     ap.add_argument("--check", action="store_true", help="validate the config and exit")
+    ap.add_argument("--insecure", action="store_true",
+                    help="bench mode: plain TCP, unsigned commands accepted (logs a warning, "
+                         "flagged in Health; same as [security] insecure = true)")
     ap.add_argument("--log-level", default="INFO",
                     choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="console log level")
     return ap
@@ -48,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.run_dir is not None:
         cfg = replace(cfg, run_dir=Path(args.run_dir))
+    if args.insecure:
+        cfg = replace(cfg, security=replace(cfg.security, insecure=True))
     if args.check:
         print(f"{args.config}: ok ({cfg.vehicle.role} {cfg.vehicle.id}, "
               f"{len(cfg.filters)} filter(s))")
@@ -62,8 +67,13 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    from protocol.fleet_security import SecurityError
+
     try:
         return AgentNode(cfg, stop).run()
+    except SecurityError as e:
+        print(f"pfleet agent: {e}", file=sys.stderr)
+        return 2
     except Exception as e:
         logging.getLogger("pfleet.agent").exception("agent failed: %s", e)
         return 1

@@ -46,6 +46,7 @@ from agent.feed import (
 )
 from agent.geo import LocalFrame
 from agent.publish import step_messages
+from agent.security import LOCAL_REFUSED, agent_security, command_id
 from protocol.codec import encode
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
 from protocol.keys import Keys
@@ -144,6 +145,7 @@ class AgentNode:
         self.stop = stop
         self.keys = Keys(cfg.prefix)
         self.frame = LocalFrame(cfg.datum.lat, cfg.datum.lon)
+        self.security = agent_security(cfg)
         self.core: AgentCore | None = AgentCore(cfg) if cfg.is_agent else None
         self.counters = Counters()
         self.inbox = Inbox(maxlen=10_000, keep_rejected=True)
@@ -183,9 +185,24 @@ class AgentNode:
                 log.warning("publish on %s failed: %s", key, e)
         self._record(key, data, t_ns)
 
-    def _ack(self, command_id: str, ok: bool, detail: str, t_ns: int) -> None:
-        self._publish(self.keys.ack(self.id), CommandAck(command_id, self.id, ok, detail[:4000]),
-                      t_ns, command=True)
+    def _ack(self, command_id: str, ok: bool, detail: str, t_ns: int, reason: str = "") -> None:
+        ack = CommandAck(command_id, self.id, ok, detail[:4000], reason=reason)
+        self._publish(self.keys.ack(self.id), self.security.sign_ack(ack, t_ns / 1e9), t_ns,
+                      command=True)
+
+    def _refused(self, item: Received, msg: Message, t_ns: int) -> bool:
+        """Refuse (ack, count, record) a command that fails authentication; True if so."""
+        reason = self.security.check_command(item.payload, msg, t_ns / 1e9)
+        if reason is None:
+            return False
+        self.counters.inc(f"auth.refused.{reason}")
+        self._record(local_topic(self.id, LOCAL_REFUSED), {
+            "key": item.key, "type": msg.TYPE, "reason": reason,
+            "issuer": getattr(msg, "issuer", "")}, t_ns)
+        if self._reject_log.allow(f"refused.{reason}", t_ns / 1e9):
+            log.warning("refused %s on %s: %s", msg.TYPE, item.key, reason)
+        self._ack(command_id(msg), False, f"refused: {reason}", t_ns, reason)
+        return True
 
     # ------------------------------------------------------------------ inbox
     def _reject(self, item: Received, t_ns: int) -> None:
@@ -217,6 +234,11 @@ class AgentNode:
         if msg is None:
             self._reject(item, t_ns)
             return
+        if isinstance(msg, (VehicleCommand, Mission, LinkCommand)):
+            if isinstance(msg, VehicleCommand) and msg.target not in (self.id, "all"):
+                return
+            if self._refused(item, msg, t_ns):
+                return
         if isinstance(msg, VehicleCommand):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self._vehicle_command(msg, t_ns)
@@ -366,7 +388,7 @@ class AgentNode:
         peer_counters, peers = self.peers.health(t_ns)
         c.update(peer_counters)
         msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters,
-                     sensor=sensor, peers=peers)
+                     sensor=sensor, peers=peers, insecure=self.security.insecure)
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
@@ -388,7 +410,8 @@ class AgentNode:
         meta = {"vehicle": self.id, "role": self.role, "seed": str(cfg.seed),
                 "prefix": cfg.prefix, "config": repr(cfg)[:4000]}
         self._log = stack.enter_context(LogWriter(run_dir / f"{self.id}.mcap", metadata=meta))
-        self._mesh = stack.enter_context(Mesh(zenoh_spec(cfg), self.keys))
+        self._mesh = stack.enter_context(Mesh(self.security.zenoh_config(zenoh_spec(cfg)),
+                                              self.keys))
         self._vehicle = vehicle_link(cfg, self.frame)
         self._vehicle.start(wait=False)
         stack.callback(self._vehicle.close)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 
@@ -42,6 +44,41 @@ def zenoh_spec(args: argparse.Namespace) -> dict[str, Any]:
     if args.multicast_scouting is not None:
         spec["multicast_scouting"] = bool(args.multicast_scouting)
     return spec
+
+
+def add_security_args(p: argparse.ArgumentParser, default_id: str | None = None) -> None:
+    """``--keys DIR``, ``--insecure``, ``--state-dir`` (and ``--id`` for tools)."""
+    g = p.add_argument_group("security (docs/security.md)")
+    g.add_argument("--keys", metavar="DIR", default=None,
+                   help="fleet keys directory (pfleet keys): ca.pem, ID.pem, ID.key, "
+                        "roster.json; required unless --insecure")
+    g.add_argument("--insecure", action="store_true",
+                   help="bench mode: plain TCP, unsigned commands, acks not verified "
+                        "(logs a warning; flagged in Health and the view)")
+    g.add_argument("--state-dir", metavar="DIR", default=None,
+                   help="where the command sequence persists (default: beside the run dir)")
+    if default_id is not None:
+        g.add_argument("--id", default=default_id,
+                       help=f"this tool's identity in --keys (default {default_id})")
+
+
+def fleet_security(args: argparse.Namespace, id_: str, prefix: str, run_dir: Path | None,
+                   prog: str) -> Any:
+    """The FleetSecurity of a base-station tool, or None after printing why (exit 2).
+
+    The command sequence persists in ``--state-dir``, else ``<run_dir>/../state``, else
+    nowhere (it is still increasing: at least the Unix time in ms, protocol.auth).
+    """
+    from protocol.fleet_security import FleetSecurity, SecurityError
+
+    state = Path(args.state_dir) if args.state_dir else (
+        run_dir.resolve().parent / "state" if run_dir is not None else None)
+    try:
+        return FleetSecurity(id_, prefix, args.keys, state, args.insecure,
+                             command_sequence=True)
+    except SecurityError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
 
 
 def stop_event() -> threading.Event:

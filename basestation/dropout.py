@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from basestation.cli_common import add_zenoh_args, zenoh_spec
+from basestation.cli_common import add_security_args, add_zenoh_args, fleet_security, zenoh_spec
 from basestation.mission import MissionError, parse_links
 from basestation.tracker import Entry, Outbox, receivers
 from protocol import CommandAck, Keys, LinkCommand, MessageError, validate_link_spec
@@ -91,23 +91,24 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--run-dir", default=None, metavar="DIR",
                    help="write DIR/dropout-<time>.mcap; read endpoints from DIR/fleet.json")
     add_zenoh_args(p)
+    add_security_args(p, default_id="tool")
     args = p.parse_args(argv)
     if not args.clear and (args.for_s is None or args.for_s <= 0):
         p.error("--for SECONDS (> 0) is required unless --clear")
     return args
 
 
-def _fleet_endpoints(run_dir: str | None) -> tuple[list[str], str | None]:
-    """Listen endpoints and prefix from a loopback run's fleet.json, if there is one."""
+def _fleet_info(run_dir: str | None) -> dict[str, Any]:
+    """A loopback run's fleet.json (endpoints, prefix, keys, insecure), if there is one."""
     if not run_dir:
-        return [], None
+        return {}
     f = Path(run_dir) / "fleet.json"
     if not f.is_file():
-        return [], None
+        return {}
     with contextlib.suppress(ValueError, OSError):
         d = json.loads(f.read_text())
-        return [str(e) for e in d.get("endpoints", [])], d.get("prefix")
-    return [], None
+        return d if isinstance(d, dict) else {}
+    return {}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,10 +123,18 @@ def run(args: argparse.Namespace) -> int:
     except (MissionError, MessageError, argparse.ArgumentTypeError) as e:
         print(f"pfleet dropout: {e}", file=sys.stderr)
         return 2
-    endpoints, fleet_prefix = _fleet_endpoints(args.run_dir)
+    info = _fleet_info(args.run_dir)
+    endpoints = [str(e) for e in info.get("endpoints", [])]
     if endpoints and not args.connect:
         args.connect = endpoints
-    keys = Keys(args.prefix or fleet_prefix or "pfleet")
+    if args.keys is None and not args.insecure:  # a loopback run's throwaway fleet keys
+        args.keys = info.get("keys")
+        args.insecure = bool(info.get("insecure", False))
+    keys = Keys(args.prefix or info.get("prefix") or "pfleet")
+    security = fleet_security(args, args.id, keys.prefix,
+                              Path(args.run_dir) if args.run_dir else None, "pfleet dropout")
+    if security is None:
+        return 2
     action = "clear" if args.clear else "apply"
     t_start = time.time()
     tag = f"dropout-{int(t_start * 1000) % 10**10}"
@@ -135,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         log = LogWriter(Path(args.run_dir) / f"{tag}.mcap",
                         metadata={"process": "dropout", "spec": json.dumps(spec)})
     try:
-        with Mesh(zenoh_spec(args), keys) as mesh:
+        with Mesh(security.zenoh_config(zenoh_spec(args)), keys) as mesh:
             inbox = Inbox()
             mesh.subscribe(keys.ack(), inbox)
             if args.agents:
@@ -165,11 +174,13 @@ def run(args: argparse.Namespace) -> int:
             while time.time() < deadline and ob.pending_any():
                 for key, msg in ob.due(time.time()):
                     pub = pubs.get(key) or pubs.setdefault(key, mesh.publisher(key, True))
-                    data = pub.put(msg)
+                    data = pub.put(security.sign_command(msg))
                     if log:
                         log.write(key, data)
                 for item in inbox.drain():
                     if isinstance(getattr(item, "message", None), CommandAck):
+                        if security.check_ack(item.payload, item.message) is not None:
+                            continue  # not signed by the vehicle it names: ignored
                         if log:
                             log.write(item.key, item.payload, log_time_ns=item.recv_time_ns)
                         ob.ack(item.message, time.time())

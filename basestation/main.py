@@ -28,7 +28,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from basestation.cli_common import add_zenoh_args, stop_event, zenoh_spec
+from basestation.cli_common import (
+    add_security_args,
+    add_zenoh_args,
+    fleet_security,
+    stop_event,
+    zenoh_spec,
+)
 from basestation.layout import with_agents
 from basestation.mission import MissionError, load
 from basestation.monitor import Monitor
@@ -66,6 +72,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-schedule", action="store_true",
                    help="ignore the mission's dropout schedule")
     add_zenoh_args(p)
+    add_security_args(p)
     return p.parse_args(argv)
 
 
@@ -87,8 +94,10 @@ class BaseStation:
     """The loop state of one base-station run (the shell; logic lives in the pure parts)."""
 
     def __init__(self, mission: Any, mesh: Any, log: Any, keys: Keys, inbox: Any,
-                 t0: float, view: str, view_every: float) -> None:
+                 t0: float, view: str, view_every: float, security: Any = None) -> None:
         self.mission = mission
+        self.security = security
+        self.auth_counters: dict[str, int] = {}
         self.mesh, self.log, self.keys, self.inbox = mesh, log, keys, inbox
         self.tracker = CommandTracker(mission, t0, run_tag=f"b{int(t0) % 100000}")
         self.monitor = Monitor(target=mission.target.id)
@@ -131,11 +140,25 @@ class BaseStation:
         info = self.keys.parse(item.key)
         kind = info.kind if info else ""
         if kind == "ack":
+            if self._forged_ack(item, msg):
+                return
             self.tracker.on_ack(msg, now)
         elif kind == "state":
             self.tracker.on_state(msg.vehicle, msg.east, msg.north)
         elif kind == "cmd/link" and isinstance(msg, LinkCommand):
             self._external_link(msg, now)
+
+    def _forged_ack(self, item: Any, msg: Any) -> bool:
+        """Count and drop an ack that is not signed by the vehicle it names; True if so."""
+        reason = self.security.check_ack(item.payload, msg) if self.security else None
+        if reason is None:
+            return False
+        k = f"auth.bad_ack.{reason}"
+        self.auth_counters[k] = self.auth_counters.get(k, 0) + 1
+        if self.auth_counters[k] in (1, 10, 100, 1000):
+            self.events.append(f"{time.strftime('%H:%M:%S')} ack for {msg.sender} thrown "
+                               f"away: {reason}")
+        return True
 
     def _external_link(self, msg: LinkCommand, now: float) -> None:
         """A link command from another tool (``pfleet dropout``): show its window."""
@@ -155,6 +178,8 @@ class BaseStation:
         """Publish what is due; redraw the view when it is time."""
         for key, msg in self.tracker.tick(now):
             with contextlib.suppress(Exception):  # a failed put is retried by the tracker
+                if self.security is not None:
+                    msg = self.security.sign_command(msg, now)
                 data = self.pubs.put(key, msg)
                 self.log.write(key, data)
         self.events.extend(f"{time.strftime('%H:%M:%S')} {e}" for e in self.tracker.outbox.log)
@@ -172,8 +197,10 @@ class BaseStation:
         if self.health_pub is None:
             self.health_pub = self.mesh.publisher(self.keys.health("base"))
         counters, peers = self.peers.health(int(now * 1e9))
+        insecure = bool(self.security and self.security.insecure)
         msg = Health(process="base", role="base", time=now,
-                     counters={**self.inbox.counters(), **counters}, peers=peers)
+                     counters={**self.inbox.counters(), **counters, **self.auth_counters},
+                     peers=peers, insecure=insecure)
         with contextlib.suppress(Exception):  # telemetry: the next one follows in 1 s
             self.log.write(self.keys.health("base"), self.health_pub.put(msg))
 
@@ -186,7 +213,8 @@ class BaseStation:
             self.monitor, now, m.name, self.tracker.mission_time(now),
             tuple((v.id, v.role) for v in m.vehicles),
             {v.id: self.tracker.status(v.id) for v in m.vehicles}, tuple(windows),
-            tuple(self.events)))
+            tuple(self.events), bool(self.security and self.security.insecure),
+            dict(self.auth_counters)))
 
     def draw(self, now: float) -> None:
         text = self.frame(now)
@@ -228,8 +256,11 @@ def run(args: argparse.Namespace) -> int:
     deadline = t0 + args.duration if args.duration is not None else None
     meta = {"process": "base", "role": "base", "mission": mission.name, "t0": repr(t0),
             "prefix": prefix, "agents": ",".join(v.id for v in mission.agents)}
+    security = fleet_security(args, "base", prefix, Path(args.run_dir), "pfleet base")
+    if security is None:
+        return 2
     try:
-        mesh_cm = Mesh(zenoh_spec(args), keys)
+        mesh_cm = Mesh(security.zenoh_config(zenoh_spec(args)), keys)
     except (MeshConfigError, Exception) as e:  # zenoh raises its own error types
         print(f"pfleet base: cannot open the Zenoh session: {e}", file=sys.stderr)
         return 2
@@ -239,7 +270,8 @@ def run(args: argparse.Namespace) -> int:
         mesh.subscribe(keys.everything(), inbox)
         mesh.watch_liveliness(keys.liveliness(), inbox)
         mesh.watch_transports(inbox)
-        base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every)
+        base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every,
+                           security)
         log.write("local/base", {"event": "start", "t0": t0, "mission": mission.name,
                                  "dropouts": [list(map(str, (d.start, d.duration)))
                                               for d in mission.dropouts]})

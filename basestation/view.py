@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from basestation.monitor import Monitor, counter_totals
+from basestation.security_view import security_lines
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,8 @@ class ViewInput:
     command_status: dict[str, str] = field(default_factory=dict)  # id -> tracker status
     windows: tuple[tuple[float, float, dict[str, Any], str], ...] = ()  # active link loss
     events: tuple[str, ...] = ()  # recent log lines (newest last)
+    insecure: bool = False  # the base station itself runs insecure
+    security_counters: dict[str, int] = field(default_factory=dict)  # base's auth.* counters
 
 
 def _num(x: float | None, fmt: str = "{:7.1f}", none: str = "-") -> str:
@@ -141,6 +144,7 @@ def render(v: ViewInput) -> str:
                      "health age"], rows)
     if m.last_reject:
         lines.append(f"last rejected: {m.last_reject}")
+    lines += security_lines(m.health, v.insecure, v.security_counters)
     if v.events:
         lines.append("")
         lines += [f"  {e}" for e in v.events[-5:]]

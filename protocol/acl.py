@@ -17,8 +17,15 @@ that has no certificate) matches no subject and gets the default: deny.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
+
+from ._check import choice, ident
+from .errors import MessageError
+
+ROLES = ("agent", "target", "base", "tool")
 
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
@@ -68,3 +75,15 @@ def access_control(prefix: str, roster: Mapping[str, str]) -> dict[str, Any]:
                          "subjects": [f"id:{i}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
+
+
+def load_roster(path: Path | str) -> dict[str, str]:
+    """``{id: role}`` from a ``roster.json`` (``pfleet keys`` writes it); ValueError if bad."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+        if not isinstance(data, dict):
+            raise ValueError("expected a JSON object {id: role}")
+        return {ident("id", k): choice("role", v, ROLES) for k, v in data.items()}
+    except (OSError, ValueError, MessageError) as e:
+        raise ValueError(f"{p}: bad fleet roster: {e}") from None

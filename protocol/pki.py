@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import json
 import os
 import secrets
 from dataclasses import dataclass
@@ -35,6 +36,8 @@ from .errors import MessageError
 ROLES = ("agent", "target", "base", "tool")
 #: Roles whose identities get a MAVLink 2 signing key (they drive a vehicle).
 VEHICLE_ROLES = ("agent", "target")
+#: The fleet roster ({id: role}) beside the certificates: the ACL generator's input.
+ROSTER_FILE = "roster.json"
 CA_DAYS = 3650
 CERT_DAYS = 825
 
@@ -153,7 +156,16 @@ def issue(directory: Path | str, id_: str, role: str, days: int = CERT_DAYS) -> 
     if role in VEHICLE_ROLES:
         _write_private(d / f"{id_}.mavlink.key", secrets.token_hex(32).encode() + b"\n")
         out.append(d / f"{id_}.mavlink.key")
-    return out
+    write_roster(d)
+    return [*out, d / ROSTER_FILE]
+
+
+def write_roster(directory: Path | str) -> Path:
+    """(Re)write ``roster.json`` ({id: role}) from the certificates in ``directory``."""
+    d = Path(directory)
+    path = d / ROSTER_FILE
+    path.write_text(json.dumps(roster(d), indent=1, sort_keys=True) + "\n")
+    return path
 
 
 def identity_of(cert: x509.Certificate, ca: x509.Certificate,

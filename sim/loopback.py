@@ -71,6 +71,7 @@ class Fleet:
     run_dir: Path
     procs: list[Proc] = field(default_factory=list)
     endpoints: dict[str, str] = field(default_factory=dict)
+    keys: Path | None = None  # fleet keys directory (None: insecure bench mode)
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -110,11 +111,28 @@ def parse_schedule(text: str, agents: list[str]) -> tuple[LinkSpec, ...]:
     return tuple(sorted(out, key=lambda s: s.start))
 
 
+def make_fleet_keys(m: Mission, run_dir: Path) -> Path:
+    """A throwaway fleet CA and one identity per process in ``RUN_DIR/keys``."""
+    from protocol.pki import init_ca, issue
+
+    keys = run_dir / "keys"
+    init_ca(keys, name=f"pfleet loopback CA {run_dir.name}")
+    for v in m.vehicles:
+        issue(keys, v.id, v.role)
+    issue(keys, "base", "base")
+    issue(keys, "tool", "tool")  # pfleet dropout --run-dir
+    return keys
+
+
 def agent_config(m: Mission, vid: str, run_dir: Path, mav_port: int, listen: str,
-                 connect: list[str], seed: int, particles: int | None) -> dict[str, Any]:
-    """The ``pfleet agent`` config (agent/config.py schema) of vehicle ``vid``."""
+                 connect: list[str], seed: int, particles: int | None,
+                 keys: Path | None = None) -> dict[str, Any]:
+    """The ``pfleet agent`` config (agent/config.py schema) of vehicle ``vid``
+    (``keys``: the fleet keys directory; None = insecure bench mode)."""
     cfg = mission_agent_config(m, vid, seed, particles)
     cfg["run_dir"] = str(run_dir)
+    cfg["security"] = ({"keys_dir": str(keys), "state_dir": str(run_dir / "state")}
+                       if keys is not None else {"insecure": True})
     cfg["mavlink"] = {"endpoint": f"udpin:127.0.0.1:{mav_port}"}
     cfg["zenoh"] = {"mode": "peer", "listen": [listen], "connect": connect,
                     "multicast_scouting": False}
@@ -128,11 +146,13 @@ def _pfleet(*args: str) -> list[str]:
 
 
 def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
-         duration: float, sensor: str = "simulated") -> Fleet:
+         duration: float, sensor: str = "simulated", insecure: bool = False) -> Fleet:
     """Write configs and the mission into ``run_dir``; the processes to start (not started).
 
     ``sensor`` ``krakensdr`` / ``net``: the agents read their bearings through that real
-    driver from one ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them."""
+    driver from one ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them.
+    Secure unless ``insecure``: a throwaway fleet CA in ``RUN_DIR/keys``, mutual TLS
+    (``tls/`` endpoints), access control and signed commands (docs/security.md)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config").mkdir(exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
@@ -142,7 +162,10 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
     fleet = Fleet(m, run_dir)
     names = [v.id for v in m.vehicles]
     zports = {n: free_port() for n in [*names, "base"]}
-    fleet.endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zports.items()}
+    keys = None if insecure else make_fleet_keys(m, run_dir)
+    fleet.keys = keys
+    scheme = "tcp" if insecure else "tls"
+    fleet.endpoints = {n: f"{scheme}/127.0.0.1:{p}" for n, p in zports.items()}
     frame = m.frame
     logs = run_dir / "logs"
     agent_ids = [v.id for v in m.agents]
@@ -158,7 +181,7 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             "--log-level", "WARNING"), logs / f"sim-{v.id}.log", "vehicle-sim"))
         others = [e for n, e in fleet.endpoints.items() if n != v.id]
         cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id], others, seed + 10 * i,
-                           particles)
+                           particles, keys)
         if real is not None and v.role == "agent":
             cfg = real.configure(cfg, v.id)
         cfg_path = run_dir / "config" / f"{v.id}.toml"
@@ -173,6 +196,8 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
     base_args = ["base", "--mission", str(mission_file), "--run-dir", str(run_dir),
                  "--listen", fleet.endpoints["base"], "--no-multicast-scouting",
                  "--view", view]
+    base_args += (["--insecure"] if keys is None else
+                  ["--keys", str(keys), "--state-dir", str(run_dir / "state")])
     for n in names:
         base_args += ["--connect", fleet.endpoints[n]]
     fleet.procs.append(Proc("base", _pfleet(*base_args), logs / "base.log", "base",
@@ -280,6 +305,7 @@ def _fleet_json(fleet: Fleet) -> dict[str, Any]:
     return {
         "mission": fleet.mission.name, "prefix": fleet.mission.prefix,
         "endpoints": list(fleet.endpoints.values()),
+        "keys": str(fleet.keys) if fleet.keys else None, "insecure": fleet.keys is None,
         "processes": {p.name: {"pid": p.popen.pid if p.popen else None, "kind": p.kind,
                                "argv": p.argv, "log": str(p.log)} for p in fleet.procs},
     }
@@ -312,6 +338,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--view", choices=("auto", "tty", "plain", "none"), default="auto",
                    help="base station live view (auto: tty on a terminal, else plain to "
                         "RUN_DIR/logs/base.log)")
+    p.add_argument("--insecure", action="store_true",
+                   help="bench mode: plain TCP, no access control, unsigned commands "
+                        "(default: a throwaway fleet CA in RUN_DIR/keys, mutual TLS, signed "
+                        "commands; docs/security.md)")
     return p.parse_args(argv)
 
 
@@ -350,7 +380,11 @@ def run(args: argparse.Namespace) -> int:
     view = args.view
     if view == "auto":
         view = "tty" if sys.stdout.isatty() else "plain"
-    fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor)
+    if args.insecure:
+        print("pfleet loopback: WARNING --insecure: plain TCP, unsigned commands; anyone on "
+              "this host can command the fleet", file=sys.stderr)
+    fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor,
+                 args.insecure)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     outcome, dead = "interrupted", []

@@ -1,13 +1,17 @@
 """Integration: real `pfleet agent` processes on 127.0.0.1 with `pfleet vehicle-sim`s.
 
 One fleet per module (two agents a1, a2 + target t, each with its own vehicle
-simulator over MAVLink UDP; Zenoh peers on explicit tcp/127.0.0.1 endpoints, multicast
+simulator over MAVLink UDP; Zenoh peers on explicit 127.0.0.1 endpoints, multicast
 scouting off) shared by the tests below, which run in file order: the last ones kill
-the processes. A probe session in the test process watches estimates, health and acks.
+the processes. The fleet is secure, as by default: a fleet CA made by the fixture,
+mutual TLS, access control from the roster, signed commands. A probe session in the
+test process holds the ``base`` identity: it signs its commands and watches estimates,
+health and acks.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -25,7 +29,9 @@ import pytest
 from agent.config import load_config
 from agent.geo import LocalFrame
 from agent.replaylog import replay
-from protocol.codec import to_wire
+from protocol.auth import sign_command
+from protocol.codec import encode, to_wire
+from protocol.fleet_security import FleetSecurity
 from protocol.inbox import Inbox
 from protocol.keys import Keys
 from protocol.log import read_log, scan_log
@@ -39,6 +45,7 @@ from protocol.messages import (
     VehicleCommand,
     VehicleState,
 )
+from protocol.pki import credentials_in, init_ca, issue
 
 pytestmark = pytest.mark.integration
 
@@ -47,6 +54,9 @@ DATUM = (41.73, -71.32)
 START = {"a1": (-40.0, 0.0), "a2": (40.0, 0.0), "t": (10.0, 60.0)}
 TARGET = np.array(START["t"])
 FILTERS = ("pf-spread", "pf", "bayes")
+#: Hostile payloads sent in the memory test (the issue's figure of 100 is measured by
+#: ``python -m sim.bench_hostile``; 20 keep this test within its time budget).
+N_HOSTILE = 20
 
 
 def _free_ports(n: int, kind: int) -> list[int]:
@@ -61,7 +71,7 @@ def _free_ports(n: int, kind: int) -> list[int]:
     return ports
 
 
-def _config(vid: str, zport: dict[str, int], mport: int, run_dir: Path) -> str:
+def _config(vid: str, zport: dict[str, int], mport: int, run_dir: Path, keys: Path) -> str:
     role = "target" if vid == "t" else "agent"
     others = [f'"tcp/127.0.0.1:{p}"' for v, p in zport.items() if v != vid]
     text = f"""
@@ -85,6 +95,8 @@ ymax = 120.0
 listen = ["tcp/127.0.0.1:{zport[vid]}"]
 connect = [{", ".join(others)}]
 multicast_scouting = false
+[security]
+keys_dir = "{keys}"
 """
     if role == "agent":
         text += """
@@ -104,14 +116,15 @@ tile_side = 1.5
 class Probe:
     """The test's own Zenoh session: latest estimates, every health message, acks."""
 
-    def __init__(self, mesh: Mesh) -> None:
-        self.mesh, self.keys = mesh, mesh.keys
+    def __init__(self, mesh: Mesh, security: FleetSecurity) -> None:
+        self.mesh, self.keys, self.security = mesh, mesh.keys, security
         self.inbox = Inbox(maxlen=100_000)
         for key in (self.keys.estimate(), self.keys.health(), self.keys.ack(), self.keys.state()):
             mesh.subscribe(key, self.inbox)
         self.estimates: dict[tuple[str, str], Estimate] = {}
         self.health: dict[str, list[Health]] = {}
         self.acks: dict[str, CommandAck] = {}
+        self.ack_payloads: dict[str, bytes] = {}
         self.states: dict[str, VehicleState] = {}
         self._pubs: dict[str, object] = {}
 
@@ -124,6 +137,7 @@ class Probe:
                 self.health.setdefault(m.process, []).append(m)
             elif isinstance(m, CommandAck):
                 self.acks[m.command_id] = m
+                self.ack_payloads[m.command_id] = item.payload
             elif isinstance(m, VehicleState):
                 self.states[m.vehicle] = m
 
@@ -142,9 +156,11 @@ class Probe:
             pub = self._pubs[key] = self.mesh.publisher(key, command=command)
         pub.put(data)  # type: ignore[attr-defined]
 
-    def command(self, key: str, msg: object, timeout: float = 5.0) -> CommandAck:
+    def command(self, key: str, msg: object, timeout: float = 5.0,
+                sign: bool = True) -> CommandAck:
+        """Publish ``msg`` (signed as the base station unless not ``sign``); its ack."""
         cid = msg.command_id  # type: ignore[attr-defined]
-        self.put(key, msg)
+        self.put(key, self.security.sign_command(msg) if sign else msg)  # type: ignore
         self.wait(lambda: cid in self.acks, timeout, f"ack of {cid}")
         return self.acks[cid]
 
@@ -160,6 +176,7 @@ class Fleet:
         self.run_dir = root / "run"
         self.procs: dict[str, subprocess.Popen] = {}
         self.configs: dict[str, Path] = {}
+        self.keys = root / "keys"
         self._files: list = []
 
     def spawn(self, name: str, args: list[str]) -> subprocess.Popen:
@@ -195,6 +212,12 @@ def fleet(tmp_path_factory) -> Iterator[tuple[Fleet, Probe]]:
     zport = dict(zip(("a1", "a2", "t", "probe"), _free_ports(4, socket.SOCK_STREAM), strict=True))
     mport = dict(zip(("a1", "a2", "t"), _free_ports(3, socket.SOCK_DGRAM), strict=True))
     frame = LocalFrame(*DATUM)
+    keys = root / "keys"
+    init_ca(keys)
+    for vid, role in (("a1", "agent"), ("a2", "agent"), ("t", "target"), ("base", "base"),
+                      ("tool", "tool")):
+        issue(keys, vid, role)
+    f.keys = keys
     try:
         for vid in ("a1", "a2", "t"):
             lat, lon = frame.to_latlon(*START[vid])
@@ -204,14 +227,17 @@ def fleet(tmp_path_factory) -> Iterator[tuple[Fleet, Probe]]:
         agents = {v: p for v, p in zport.items() if v != "probe"}
         for vid in ("t", "a1", "a2"):
             cfg = root / f"{vid}.toml"
-            cfg.write_text(_config(vid, agents, mport[vid], f.run_dir))
+            cfg.write_text(_config(vid, agents, mport[vid], f.run_dir, keys))
             f.configs[vid] = cfg
             f.spawn(vid, ["-m", "pfleet_cli", "agent", "--config", str(cfg)])
         spec = {"listen": [f"tcp/127.0.0.1:{zport['probe']}"],
                 "connect": [f"tcp/127.0.0.1:{p}" for p in agents.values()],
                 "multicast_scouting": False}
-        with Mesh(spec, Keys("pfleet")) as mesh:
-            probe = Probe(mesh)
+        security = FleetSecurity("base", "pfleet", keys, root / "base-state",
+                                 command_sequence=True)
+        with Mesh(security.zenoh_config(spec), Keys("pfleet")) as mesh:
+            probe = Probe(mesh, security)
+            f.zspec = {**spec, "listen": []}
             probe.wait(lambda: all((a, "pf") in probe.estimates for a in ("a1", "a2")), 20.0,
                        "first estimates of both agents")
             yield f, probe
@@ -259,6 +285,40 @@ def test_vehicle_command_is_relayed_to_the_autopilot_and_acked(fleet):
     again = probe.command(probe.keys.vehicle_command("t"), VehicleCommand(
         "test.goto.1", "t", "goto", {"east": goal[0], "north": goal[1]}))
     assert again.ok and again.detail == ack.detail
+
+
+def test_commands_failing_authentication_are_refused_acked_and_counted(fleet, tmp_path):
+    f, probe = fleet
+    base, a2, tool = (credentials_in(f.keys, i) for i in ("base", "a2", "tool"))
+    init_ca(tmp_path)  # another CA: a certificate that is not the fleet's
+    issue(tmp_path, "base", "base")
+    outsider = credentials_in(tmp_path, "base")
+    now = time.time()
+
+    def goto(cid: str) -> VehicleCommand:  # would drive a1 40 m east if it ran
+        return VehicleCommand(cid, "a1", "goto", {"east": 0.0, "north": 0.0, "speed": 2.0})
+
+    good = sign_command(goto("atk.tampered"), base, int(now * 1000) + 10**9, now)
+    cases = [
+        ("unsigned", goto("atk.unsigned")),
+        ("wrong_role", sign_command(goto("atk.vehicle"), a2, 1, now)),  # a member's key
+        ("wrong_role", sign_command(goto("atk.tool"), tool, 1, now)),  # tool: links only
+        ("expired", sign_command(goto("atk.expired"), base, int(now * 1000), now - 120)),
+        ("bad_certificate", sign_command(goto("atk.outsider"), outsider, 1, now)),
+        ("bad_signature", dataclasses.replace(good, params={"east": 5.0, "north": 0.0})),
+    ]
+    h0 = probe.next_health("a1")
+    for reason, msg in cases:
+        ack = probe.command(probe.keys.vehicle_command("a1"), msg, sign=False)
+        assert (ack.ok, ack.reason) == (False, reason), (msg.command_id, ack)
+        assert probe.security.check_ack(probe.ack_payloads[msg.command_id], ack) is None
+    h1 = probe.next_health("a1")
+    for reason in {r for r, _ in cases}:
+        n = sum(r == reason for r, _ in cases)
+        k = f"auth.refused.{reason}"
+        assert h1.counters.get(k, 0) - h0.counters.get(k, 0) == n, k
+    st = probe.states["a1"]
+    assert math.hypot(st.east - START["a1"][0], st.north - START["a1"][1]) < 2.0  # never ran
 
 
 def _counter(h: Health, *names: str) -> int:
@@ -331,27 +391,52 @@ def _garbage(keys: Keys, rng: np.random.Generator) -> Iterator[tuple[str, bytes]
                                                                      "spec": {"model": 7}}),
         b"\x00" * 300_000,
     ]
-    targets = [keys.state("t"), keys.state("a2"), keys.particles("a2", "pf"),
-               keys.particles("a2", "pf-spread"), keys.tiles("a2", "bayes"),
-               keys.vehicle_command("a1"), keys.link_command("a1"), keys.mission("a1"),
-               keys.vehicle_command("all"), keys.link_command("all"), keys.mission("all"),
-               keys.particles("zz", "pf")]
-    for key in targets:
+    # (sender identity, key): each key's owner sends (access control admits only that)
+    targets = [("t", keys.state("t")), ("a2", keys.state("a2")),
+               ("a2", keys.particles("a2", "pf")), ("a2", keys.particles("a2", "pf-spread")),
+               ("a2", keys.tiles("a2", "bayes")), ("base", keys.vehicle_command("a1")),
+               ("base", keys.link_command("a1")), ("base", keys.mission("a1")),
+               ("base", keys.vehicle_command("all")), ("base", keys.link_command("all")),
+               ("base", keys.mission("all"))]
+    for who, key in targets:
         for p in payloads:
-            yield key, p
+            yield who, key, p
         for _ in range(5):
-            yield key, rng.bytes(int(rng.integers(1, 2000)))
+            yield who, key, rng.bytes(int(rng.integers(1, 2000)))
+
+
+def _member_session(f: Fleet, who: str) -> Mesh:
+    """Another session holding fleet identity ``who`` (as a compromised member would)."""
+    return Mesh(FleetSecurity(who, "pfleet", f.keys).zenoh_config(f.zspec), Keys("pfleet"))
 
 
 def test_fuzzed_payloads_are_rejected_and_the_agent_keeps_estimating(fleet):
     f, probe = fleet
-    h0 = probe.next_health("a1")
-    rng = np.random.default_rng(2024)
-    for _round in range(3):
-        for key, data in _garbage(probe.keys, rng):
-            probe.put(key, data, command=False)
-        time.sleep(0.3)
-    h1 = probe.next_health("a1")
+    with _member_session(f, "a2") as as_a2, _member_session(f, "t") as as_t:
+        pubs = {"base": probe.put}
+        for who, m in (("a2", as_a2), ("t", as_t)):
+            cache: dict[str, object] = {}
+
+            def put(key, data, command=False, m=m, cache=cache):
+                pub = cache.get(key) or cache.setdefault(key, m.publisher(key))
+                pub.put(data)
+            pubs[who] = put
+        time.sleep(1.0)  # the two sessions join the mesh
+        # the base identity publishing under another id is kept out by access control
+        ha = probe.next_health("a1")
+        for _ in range(20):
+            probe.put(probe.keys.particles("a2", "pf"), b"\xc1", command=False)
+        time.sleep(0.3)  # loopback delivers in ms: had they been admitted, they are in by now
+        hb = probe.next_health("a1")
+        assert hb.counters.get("inbox.rejected.particles", 0) == \
+            ha.counters.get("inbox.rejected.particles", 0)
+        h0 = probe.next_health("a1")
+        rng = np.random.default_rng(2024)
+        for _round in range(3):
+            for who, key, data in _garbage(probe.keys, rng):
+                pubs[who](key, data, command=False)
+            time.sleep(0.3)
+        h1 = probe.next_health("a1")
     h2 = probe.next_health("a1")
     rejected = sum(v for k, v in h2.counters.items() if k.startswith("inbox.rejected."))
     rejected0 = sum(v for k, v in h0.counters.items() if k.startswith("inbox.rejected."))
@@ -366,6 +451,87 @@ def test_fuzzed_payloads_are_rejected_and_the_agent_keeps_estimating(fleet):
     errs = _errors(probe)
     assert all(e < 8.0 for e in errs.values()), errs  # still on the target (which moved ~5 m)
     assert "rejected" in f.log_text("a1")  # logged (rate-limited)
+
+
+def _vm_hwm_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmHWM")
+
+
+def hostile_payloads() -> list[bytes]:
+    """Maximal hostile payloads: each as large as Zenoh lets through (16 MiB), built to
+    expand on decode (empty maps, nested arrays within the per-container limits, a
+    bulk array beyond the bin limit), plus one over Zenoh's cap."""
+    mib16 = 16 * 1024 * 1024
+    n = mib16 - 16
+    flat = b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n  # one array of 16 M empty maps
+    inner = b"\xdc" + (10_000).to_bytes(2, "big") + b"\x80" * 10_000
+    k = (mib16 - 64) // len(inner)
+    nested = b"\xdd" + k.to_bytes(4, "big") + inner * k  # arrays of 10,000 empty maps
+    big_bin = msgpack.packb({"v": 2, "t": "particle_subset", "sender": "a2", "filter": "pf",
+                             "time": 1.0, "total": 1, "particles": {
+                                 "dtype": "<f4", "shape": [mib16 // 8 - 64, 2],
+                                 "data": b"\0" * (mib16 - 512)}})
+    over_cap = b"\x80" * (mib16 + 1024 * 1024)
+    return [flat, nested, big_bin, over_cap]
+
+
+def test_maximal_hostile_payloads_cost_bounded_memory_and_tracking_goes_on(fleet):
+    """An insider (a2's identity) floods a1 with 16 MiB decode bombs on its gossip key."""
+    f, probe = fleet
+    pid = f.procs["a1"].pid
+    payloads = hostile_payloads()
+    with _member_session(f, "a2") as as_a2:
+        pub = as_a2.publisher(probe.keys.particles("a2", "pf"))
+        time.sleep(1.0)  # the session joins the mesh
+        h0 = probe.next_health("a1")
+        hwm0 = _vm_hwm_kb(pid)
+        for i in range(N_HOSTILE):
+            pub.put(payloads[i % len(payloads)])
+        time.sleep(1.0)
+        h1 = probe.next_health("a1")
+        h1 = probe.next_health("a1")
+    hwm1 = _vm_hwm_kb(pid)
+    rejected = h1.counters.get("inbox.rejected.particles", 0) - \
+        h0.counters.get("inbox.rejected.particles", 0)
+    # the 3 of 4 under Zenoh's cap reach decode and are rejected (drop-on-congestion
+    # publisher: some may be dropped before, hence >= 1 of each kind in N_HOSTILE / 4 rounds)
+    assert rejected >= 3, rejected
+    grew_mb = (hwm1 - hwm0) / 1024
+    print(f"a1 peak RSS {hwm0 / 1024:.0f} MB -> {hwm1 / 1024:.0f} MB after {N_HOSTILE} "
+          f"hostile 16 MiB payloads (+{grew_mb:.0f} MB)")
+    # without the pre-scan a 16 MiB array of empty maps alone costs ~1 GB; Zenoh's
+    # buffers plus one payload copy in decode are ~3 x 16 MiB
+    assert grew_mb < 150, grew_mb
+    assert h1.counters["steps"] > h0.counters["steps"]
+    probe.estimates.clear()
+    probe.wait(lambda: all((a, "pf") in probe.estimates for a in ("a1", "a2")), 5.0,
+               "estimates after the flood")
+    assert all(e < 8.0 for e in _errors(probe).values())
+
+
+def test_a_command_replayed_after_a_restart_is_refused(fleet):
+    f, probe = fleet
+    key = probe.keys.link_command("t")  # the target ignores link commands: harmless
+    msg = probe.security.sign_command(LinkCommand("rep.1", {"links": ["*"], "model": "dropout",
+                                                            "duration": 1.0}))
+    data = encode(msg)
+    probe.put(key, data)
+    probe.wait(lambda: "rep.1" in probe.acks, 5.0, "ack of rep.1")
+    assert probe.acks["rep.1"].ok
+    p = f.procs["t"]
+    p.terminate()
+    assert p.wait(timeout=5) == 0
+    n = len(probe.health.get("t", []))
+    f.spawn("t", ["-m", "pfleet_cli", "agent", "--config", str(f.configs["t"])])
+    probe.wait(lambda: len(probe.health.get("t", [])) > n, 15.0, "the restarted target")
+    del probe.acks["rep.1"]
+    probe.put(key, data)  # the sniffed bytes, again, to the restarted process
+    probe.wait(lambda: "rep.1" in probe.acks, 5.0, "ack of the replay")
+    assert (probe.acks["rep.1"].ok, probe.acks["rep.1"].reason) == (False, "replayed")
+    assert probe.next_health("t").counters.get("auth.refused.replayed") == 1
 
 
 def test_sigkill_mid_run_leaves_a_readable_log(fleet):

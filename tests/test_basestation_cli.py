@@ -1,7 +1,9 @@
 """`pfleet base` and `pfleet dropout` as real processes on a real Zenoh mesh (127.0.0.1).
 
 The test process is one more Zenoh peer playing a vehicle process / agent: it
-acknowledges (or not) what it receives, exactly as the wire protocol says.
+acknowledges (or not) what it receives, exactly as the wire protocol says. These tests
+are about re-sending, recording and reporting, so the tools run ``--insecure`` (plain
+TCP, unsigned); the secure paths are tests/test_agent_live.py and test_security_*.py.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def _port() -> int:
 
 
 def _pfleet(*args: str, **kw) -> subprocess.Popen:
+    args = (*args, "--insecure")  # the test peer plays an unsigned vehicle (docstring)
     return subprocess.Popen([sys.executable, "-m", "pfleet_cli", *args], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, **kw)

@@ -50,6 +50,7 @@ class MavlinkConfig:
     endpoint: str
     signing_key_file: Path | None = None
     stale_after_s: float = 2.0
+    sysid: int | None = None  # the autopilot's system id; None = the first heard (bench)
 
 
 @dataclass(frozen=True)
@@ -285,9 +286,17 @@ def _mavlink(t: _Table, base: Path) -> MavlinkConfig:
         endpoint=t.str("endpoint"),
         signing_key_file=t.path_("signing_key_file", base, None),
         stale_after_s=t.float("stale_after_s", 2.0, **_POS),
+        sysid=_sysid(t),
     )
     t.done()
     return m
+
+
+def _sysid(t: _Table) -> int | None:
+    v = t.int("sysid", None, min=1, what="int in [1, 255]")
+    if v is not None and v > 255:
+        raise ConfigError(f"{t.where('sysid')}: expected int in [1, 255], got {v}")
+    return v
 
 
 def _datum(t: _Table) -> Datum:
@@ -308,11 +317,13 @@ def _area(t: _Table) -> Area:
 def _zenoh(t: _Table, base: Path) -> ZenohConfig:
     config_file = t.path_("config_file", base, None)
     if config_file is not None:
-        others = sorted(k for k in ("mode", "listen", "connect", "multicast_scouting") if t.has(k))
+        others = sorted(k for k in ("mode", "connect", "multicast_scouting") if t.has(k))
         if others:
             raise ConfigError(f"{t.where(others[0])}: cannot be combined with zenoh.config_file")
+        # listen may: one shared zenoh.json5, each host listening on its own address
+        z = ZenohConfig(config_file=config_file, listen=t.strlist("listen", ()))
         t.done()
-        return ZenohConfig(config_file=config_file)
+        return z
     z = ZenohConfig(
         mode=t.str("mode", "peer", choices=ZENOH_MODES),
         listen=t.strlist("listen", ()),

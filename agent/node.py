@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.bounds import bounds_for, violation
 from agent.commands import CommandRunner
 from agent.config import AgentConfig
 from agent.core import AgentCore, StepOutput
@@ -119,7 +120,10 @@ def zenoh_spec(cfg: AgentConfig) -> dict[str, Any]:
     """The ``protocol.mesh.make_config`` dict of an agent config."""
     z = cfg.zenoh
     if z.config_file is not None:
-        return {"config_file": str(z.config_file)}
+        spec: dict[str, Any] = {"config_file": str(z.config_file)}
+        if z.listen:  # this host's own address (the shared file listens nowhere)
+            spec["listen"] = list(z.listen)
+        return spec
     return {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
             "multicast_scouting": z.multicast_scouting}
 
@@ -132,7 +136,7 @@ def vehicle_link(cfg: AgentConfig, frame: LocalFrame) -> Any:
     kwargs: dict[str, Any] = {"stale_after_s": m.stale_after_s}
     if m.signing_key_file is not None:
         kwargs["signing_key_file"] = str(m.signing_key_file)
-    return VehicleLink(m.endpoint, frame, **kwargs)
+    return VehicleLink(m.endpoint, frame, m.sysid, **kwargs)
 
 
 class AgentNode:
@@ -146,6 +150,7 @@ class AgentNode:
         self.keys = Keys(cfg.prefix)
         self.frame = LocalFrame(cfg.datum.lat, cfg.datum.lon)
         self.security = agent_security(cfg)
+        self.bounds = bounds_for(cfg.area)  # the mission's, once one arrives
         self.core: AgentCore | None = AgentCore(cfg) if cfg.is_agent else None
         self.counters = Counters()
         self.inbox = Inbox(maxlen=10_000, keep_rejected=True)
@@ -246,6 +251,7 @@ class AgentNode:
         if isinstance(msg, Mission):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self.counters.inc("commands.mission")
+            self.bounds = bounds_for(self.cfg.area, msg.document)
             self._ack(msg.mission_id, True, f"mission {msg.mission_id} v{msg.version} noted",
                       t_ns)
             return
@@ -270,6 +276,13 @@ class AgentNode:
         if cmd.target not in (self.id, "all"):
             return
         self.counters.inc("commands.vehicle")
+        why = violation(cmd.kind, cmd.params, self.bounds, self.frame.to_local)
+        if why is not None:
+            self.counters.inc("bounds.refused")
+            self._record(local_topic(self.id, LOCAL_REFUSED), {
+                "type": cmd.TYPE, "reason": "out_of_bounds", "detail": why}, t_ns)
+            self._ack(cmd.command_id, False, f"refused: {why}", t_ns, "out_of_bounds")
+            return
         assert self._runner is not None
         earlier = self._runner.submit(cmd)
         if earlier is not None:

@@ -54,7 +54,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-CHECKS = ("config", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
+CHECKS = ("config", "security", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
 PASS, WARN, FAIL, SKIP = "pass", "warn", "fail", "skip"
 #: Rough recording volume of one agent with the default three filters, MB per hour
 #: (states, gossip received, tiles, own publications, step records).
@@ -389,7 +389,9 @@ def _gather_mesh(cfg: Any, a: argparse.Namespace) -> tuple[dict[str, str], set[s
     session_spec = {**spec, "listen": []}
     offsets: dict[str, list[float]] = {}
     members: set[str] = set()
-    with Mesh(session_spec, keys) as mesh:
+    from agent.security import agent_security
+
+    with Mesh(agent_security(cfg).zenoh_config(session_spec), keys) as mesh:
         inbox = Inbox(maxlen=10_000)
         mesh.subscribe(keys.state(), inbox)
         mesh.subscribe(keys.health(), inbox)
@@ -464,6 +466,10 @@ def gather(a: argparse.Namespace) -> list[Check]:
     n = len(cfg.filters)
     checks = [check_config(a.config, None, f"{cfg.vehicle.role} {cfg.vehicle.id}, "
                                            f"{n} filter{'s' if n != 1 else ''}")]
+    from agent.preflight_security import check_security
+
+    checks.append(Check("security", SKIP, "--skip") if "security" in skip
+                  else check_security(cfg, Check, PASS, WARN, FAIL))
     if {"heartbeat", "gps"} - skip:
         got = _gather_autopilot(cfg, a)
         checks += [c if c.name not in skip else Check(c.name, SKIP, "--skip") for c in got]

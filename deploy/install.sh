@@ -2,17 +2,24 @@
 # Install or upgrade pfleet into a virtual environment under a fixed prefix.
 #
 #   deploy/install.sh [--prefix DIR] [--source DIR] [--python PYTHON]
+#   deploy/install.sh --keys DIR --id ID [--etc DIR]     (fleet identity only)
 #
 # * PREFIX (default /opt/pfleet) gets venv/ and bin/pfleet (a symlink for the units).
 # * Idempotent: the source tree's fingerprint is stored in PREFIX/installed.sha256;
 #   when it matches, the script changes nothing and says so.
 # * Upgrades in place: a changed source tree is reinstalled into the same venv.
 # * Needs nothing beyond Python >= 3.11 with venv and the Python package index.
+# * --keys: copy identity ID from a `pfleet keys` directory to ETC/keys (default
+#   /etc/pfleet/keys; directory 0700, keys 0600, owned by root): ca.pem, roster.json,
+#   ID.pem, ID.key, ID.mavlink.key; never ca.key. Installs nothing else.
 set -euo pipefail
 
 prefix=/opt/pfleet
 source_dir=$(cd "$(dirname "$0")/.." && pwd)
 python=python3
+keys_dir=""
+key_id=""
+etc=/etc/pfleet
 
 die() { echo "install.sh: $*" >&2; exit 1; }
 while [ $# -gt 0 ]; do
@@ -20,10 +27,30 @@ while [ $# -gt 0 ]; do
     --prefix) prefix=${2:?--prefix needs a directory}; shift 2 ;;
     --source) source_dir=${2:?--source needs a directory}; shift 2 ;;
     --python) python=${2:?--python needs an interpreter}; shift 2 ;;
-    -h|--help) sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --keys) keys_dir=${2:?--keys needs a directory}; shift 2 ;;
+    --id) key_id=${2:?--id needs an identity}; shift 2 ;;
+    --etc) etc=${2:?--etc needs a directory}; shift 2 ;;
+    -h|--help) sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) die "unknown option '$1' (see --help)" ;;
   esac
 done
+
+if [ -n "$keys_dir" ]; then
+  [ -n "$key_id" ] || die "--keys needs --id ID (the identity of this host)"
+  for f in ca.pem roster.json "$key_id.pem" "$key_id.key"; do
+    [ -f "$keys_dir/$f" ] || die "no $f in '$keys_dir' (pfleet keys --dir $keys_dir issue $key_id ...)"
+  done
+  umask 077
+  install -d -m 700 "$etc/keys"
+  install -m 644 "$keys_dir/ca.pem" "$keys_dir/roster.json" "$keys_dir/$key_id.pem" "$etc/keys/"
+  install -m 600 "$keys_dir/$key_id.key" "$etc/keys/"
+  if [ -f "$keys_dir/$key_id.mavlink.key" ]; then
+    install -m 600 "$keys_dir/$key_id.mavlink.key" "$etc/keys/"
+  fi
+  if [ "$(id -u)" = 0 ]; then chown -R root:root "$etc/keys"; fi
+  echo "fleet identity $key_id installed in $etc/keys (root only)"
+  exit 0
+fi
 
 [ -f "$source_dir/pyproject.toml" ] || die "no pyproject.toml in source '$source_dir'"
 command -v "$python" >/dev/null || die "python interpreter '$python' not found"

@@ -133,7 +133,7 @@ def agent_config(m: Mission, vid: str, run_dir: Path, mav_port: int, listen: str
     cfg["run_dir"] = str(run_dir)
     cfg["security"] = ({"keys_dir": str(keys), "state_dir": str(run_dir / "state")}
                        if keys is not None else {"insecure": True})
-    cfg["mavlink"] = {"endpoint": f"udpin:127.0.0.1:{mav_port}"}
+    cfg["mavlink"] = {"endpoint": f"udpin:127.0.0.1:{mav_port}", "sysid": m.vehicle(vid).sysid}
     cfg["zenoh"] = {"mode": "peer", "listen": [listen], "connect": connect,
                     "multicast_scouting": False}
     if "sensor" in cfg:

@@ -166,15 +166,60 @@ class NetnsLab:
         _ip("link", "del", self.bridge, check=False)
 
 
-def deploy_vehicle_config(vid: str, num_particles: int = 2000) -> str:
+#: The reference field addresses the shipped deploy files use.
+REFERENCE = {"base": "192.168.50.10", "a1": "192.168.50.11", "a2": "192.168.50.12",
+             "t": "192.168.50.13"}
+
+
+def _lab_edits(text: str, lab: NetnsLab | None, keys: Path | None) -> str:
+    """Reference addresses -> the lab's; keys: the test's fleet keys, else plain TCP."""
+    if lab is not None:
+        for host, ref in REFERENCE.items():
+            text = text.replace(f"tls/{ref}:", f"tls/{lab.address[host]}:")
+    if keys is not None:
+        return text.replace("/etc/pfleet/keys", str(keys))
+    return text.replace('"tls/', '"tcp/')
+
+
+def deploy_vehicle_config(vid: str, num_particles: int = 2000, lab: NetnsLab | None = None,
+                          keys: Path | None = None, state: Path | None = None) -> str:
     """The shipped ``deploy/config/<vid>.toml`` with the lab's edits: the autopilot on the
-    namespace's own ``udpin:127.0.0.1:14550`` (what mavlink-router would feed) and
-    ``num_particles``."""
+    namespace's own ``udpin:127.0.0.1:14550`` (what mavlink-router would feed),
+    ``num_particles``, the lab's addresses and, with ``keys``, the test's fleet keys and
+    ``state`` directory (the simulator must then sign with ``<keys>/<vid>.mavlink.key``);
+    without ``keys`` the insecure bench mode (plain TCP, no MAVLink signing)."""
     text = (_ROOT / "deploy" / "config" / f"{vid}.toml").read_text()
     text, n = re.subn(r"^endpoint = .*$", 'endpoint = "udpin:127.0.0.1:14550"', text,
                       flags=re.M)
     assert n == 1
+    text = _lab_edits(text, lab, keys)
+    if keys is not None and state is not None:
+        text = text.replace("/var/lib/pfleet/state", str(state / vid))
+    if keys is None:
+        text = re.sub(r"^signing_key_file = .*\n", "", text, flags=re.M)
+        text = re.sub(r"^\[security\].*", "[security]\ninsecure = true\n", text,
+                      flags=re.M | re.S)
     return text.replace("num_particles = 2000", f"num_particles = {num_particles}")
+
+
+def deploy_zenoh_config(lab: NetnsLab, keys: Path | None) -> str:
+    """The shipped ``deploy/zenoh/peer-wifi.json5`` with the lab's addresses (and the
+    test's fleet CA; without ``keys`` plain TCP)."""
+    text = _lab_edits((_ROOT / "deploy" / "zenoh" / "peer-wifi.json5").read_text(), lab, keys)
+    assert "192.168.50." not in text.split("{", 1)[1], "every reference address replaced"
+    return text
+
+
+def fleet_keys(root: Path, ids: Iterable[tuple[str, str]] = (
+        ("base", "base"), ("a1", "agent"), ("a2", "agent"), ("t", "target"))) -> Path:
+    """deploy/README.md's identities in ``root/keys`` (protocol.pki: what `pfleet keys` runs)."""
+    from protocol.pki import init_ca, issue
+
+    keys = root / "keys"
+    init_ca(keys)
+    for vid, role in ids:
+        issue(keys, vid, role)
+    return keys
 
 
 class Procs:

@@ -317,6 +317,17 @@ def test_commands_failing_authentication_are_refused_acked_and_counted(fleet, tm
         n = sum(r == reason for r, _ in cases)
         k = f"auth.refused.{reason}"
         assert h1.counters.get(k, 0) - h0.counters.get(k, 0) == n, k
+    # genuine base-station commands outside the mission's safety bounds (area -100..100 x
+    # -20..120, 25 m margin; max speed 3 m/s by default): refused with the reason
+    far = VehicleCommand("bnd.far", "a1", "goto", {"east": 500.0, "north": 0.0})
+    fast = VehicleCommand("bnd.fast", "a1", "goto", {"east": -40.0, "north": 1.0, "speed": 9.0})
+    lat, lon = LocalFrame(*DATUM).to_latlon(0.0, 400.0)
+    glob = VehicleCommand("bnd.global", "a1", "waypoints", {"points": [[lat, lon]],
+                                                            "frame": "global"})
+    for msg in (far, fast, glob):
+        ack = probe.command(probe.keys.vehicle_command("a1"), msg)
+        assert (ack.ok, ack.reason) == (False, "out_of_bounds"), ack
+    assert probe.next_health("a1").counters["bounds.refused"] >= 3
     st = probe.states["a1"]
     assert math.hypot(st.east - START["a1"][0], st.north - START["a1"][1]) < 2.0  # never ran
 

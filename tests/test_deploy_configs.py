@@ -13,6 +13,7 @@ import pytest
 
 from agent.config import load_config
 from basestation.mission import load as load_mission
+from protocol.limits import ZENOH_RX_MAX_MESSAGE_SIZE
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -91,19 +92,33 @@ def test_zenoh_configs_load(path: Path) -> None:
     assert make_config({"config_file": str(path)}) is not None
     mode = json.loads(conf.get_json("mode"))
     assert mode in ("peer", "router")
-    listen = json.loads(conf.get_json("listen/endpoints"))
-    assert listen and all(e.endswith(":7447") for e in listen)
+    # each host listens on its own address (its vehicle config / --listen), never 0.0.0.0
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    assert not re.search(r"/(0\.0\.0\.0|\[::\]):", path.read_text())
     if path.name != "peer-multicast.json5":
         connect = json.loads(conf.get_json("connect/endpoints"))
+        assert all(e.startswith("tls/") and e.endswith(":7447") for e in connect)
         hosts = {e.split("/")[1].rsplit(":", 1)[0] for e in connect}
         expected = set(REFERENCE.values()) - ({REFERENCE["base"]} if mode == "router" else set())
         assert hosts == expected, "every fleet member's reference address"
         assert not json.loads(conf.get_json("scouting/multicast/enabled"))
     else:
         assert json.loads(conf.get_json("scouting/multicast/enabled"))
-    if "tls" in path.name:
-        assert all(e.startswith("tls/") for e in listen)
-        assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    # secure and bounded by default (docs/security.md)
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == \
+        ZENOH_RX_MAX_MESSAGE_SIZE
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+
+
+@pytest.mark.parametrize("name", ["a1", "a2", "t"])
+def test_vehicle_configs_are_secure_by_default(name: str) -> None:
+    cfg = load_config(DEPLOY / "config" / f"{name}.toml")
+    assert not cfg.security.insecure and cfg.security.keys_dir == Path("/etc/pfleet/keys")
+    assert cfg.mavlink.signing_key_file == Path(f"/etc/pfleet/keys/{name}.mavlink.key")
+    assert cfg.mavlink.sysid == {"a1": 1, "a2": 2, "t": 10}[name]
+    assert cfg.zenoh.listen == (f"tls/{REFERENCE[name]}:7447",)
+    assert not re.search(r"0\.0\.0\.0:", (DEPLOY / "config" / f"{name}.toml").read_text())
 
 
 @pytest.mark.parametrize("name", UNITS)

@@ -43,6 +43,8 @@ from tests.netns_lab import (
     NetnsLab,
     Procs,
     deploy_vehicle_config,
+    deploy_zenoh_config,
+    fleet_keys,
     read_records,
     unavailable_reason,
 )
@@ -59,14 +61,6 @@ DROP_START, DROP_LEN = 12.0, 6.0  # mission clock (s from the base station's sta
 TEARDOWN_AT = 24.0  # mission clock
 AFTER_S = 10.0  # how long the fleet runs without the base station
 TRACK_M = 8.0  # "on the target": the area is 120 m x 80 m; the fix is good to ~1-3 m
-
-
-def _zenoh_config(lab: NetnsLab) -> str:
-    text = (DEPLOY / "zenoh" / "peer-wifi.json5").read_text()
-    for host, ref in REFERENCE.items():
-        text = text.replace(f'"tcp/{ref}:', f'"tcp/{lab.address[host]}:')
-    assert "192.168.50." not in text.split("{", 1)[1], "every reference address replaced"
-    return text
 
 
 def _mission() -> str:
@@ -127,16 +121,19 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
     with NetnsLab(HOSTS) as lab:
         procs = Procs(lab, tmp_path)
         try:
-            (tmp_path / "zenoh.json5").write_text(_zenoh_config(lab))
+            keys = fleet_keys(tmp_path)
+            (tmp_path / "zenoh.json5").write_text(deploy_zenoh_config(lab, keys))
             (tmp_path / "mission.toml").write_text(mission_text)
             for vid in ("t", *AGENTS):
-                (tmp_path / f"{vid}.toml").write_text(deploy_vehicle_config(vid, NUM_PARTICLES))
+                (tmp_path / f"{vid}.toml").write_text(deploy_vehicle_config(
+                    vid, NUM_PARTICLES, lab, keys, tmp_path / "state"))
                 v = mission.vehicle(vid)
                 lat, lon = (float(x) for x in frame.to_latlon(*v.start))
                 procs.start(f"sim-{vid}", vid, [
                     "vehicle-sim", "--id", vid, "--sysid", str(v.sysid), "--mavlink",
                     "udpout:127.0.0.1:14550", "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}",
-                    "--heading", str(v.heading_deg)])
+                    "--heading", str(v.heading_deg),
+                    "--signing-key-file", str(keys / f"{vid}.mavlink.key")])
                 procs.start(vid, vid, ["agent", "--config", str(tmp_path / f"{vid}.toml"),
                                        "--run-dir", str(run_dir / vid)])
             deadline = time.monotonic() + 30
@@ -147,6 +144,8 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
             time.sleep(2.0)
             t_base = time.time()
             procs.start("base", "base", ["base", "--mission", str(tmp_path / "mission.toml"),
+                                         "--keys", str(keys), "--listen",
+                                         f"tls/{lab.address['base']}:7447",
                                          "--zenoh-config", str(tmp_path / "zenoh.json5"),
                                          "--view", "none", "--run-dir", str(run_dir / "base")])
             time.sleep(3.0)
@@ -188,7 +187,8 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
     assert pre.returncode == 0 and doc["ok"], pre.stdout + pre.stderr
     peers = checks["peers"]["data"]
     assert set(peers["members"]) >= {"a2", "t", "base"}
-    assert peers["endpoints"] == {f"tcp/{lab.address[h]}:7447": ("self" if h == "a1" else "ok")
+    assert checks["security"]["status"] == "pass", checks["security"]
+    assert peers["endpoints"] == {f"tls/{lab.address[h]}:7447": ("self" if h == "a1" else "ok")
                                   for h in HOSTS}
     assert set(checks["clock"]["data"]["median_offset_s"]) >= {"a2", "t"}
 

@@ -118,9 +118,14 @@ def _config(tmp: Path, mport: int, zlisten: int, zpeer: int) -> Path:
     text = (ROOT / "deploy" / "config" / "a1.toml").read_text()
     text = re.sub(r'^endpoint = .*$', f'endpoint = "udpin:127.0.0.1:{mport}"', text, flags=re.M)
     text = re.sub(r'^run_dir = .*$', f'run_dir = "{tmp / "runs"}"', text, flags=re.M)
-    text = text.replace('config_file = "zenoh.json5"',
-                        f'listen = ["tcp/127.0.0.1:{zlisten}"]\n'
-                        f'connect = ["tcp/127.0.0.1:{zpeer}"]\nmulticast_scouting = false')
+    text = re.sub(r'^config_file = "zenoh.json5".*\nlisten = .*$',
+                  f'listen = ["tcp/127.0.0.1:{zlisten}"]\n'
+                  f'connect = ["tcp/127.0.0.1:{zpeer}"]\nmulticast_scouting = false',
+                  text, flags=re.M)
+    # a bench: these checks are about the autopilot and the mesh (security: its own test)
+    text = re.sub(r"^\[security\].*", "[security]\ninsecure = true", text,
+                  flags=re.M | re.S)
+    text = re.sub(r"^(sysid|signing_key_file) = .*\n", "", text, flags=re.M)
     path = tmp / "a1.toml"
     path.write_text(text)
     return path
@@ -181,7 +186,7 @@ def test_missing_autopilot_is_reported_clearly(tmp_path: Path) -> None:
     lines = r.stdout.splitlines()
     assert any(ln.startswith("FAIL  heartbeat  no autopilot heartbeat") for ln in lines)
     assert any(ln.strip().startswith("fix: is the autopilot powered") for ln in lines)
-    assert lines[-1] == "preflight: NOT ready: heartbeat"
+    assert lines[-1] == "preflight: NOT ready: security, heartbeat"  # insecure bench: WARN
 
 
 @pytest.mark.integration
@@ -236,3 +241,32 @@ def test_passes_against_vehicle_sim_and_a_peer(tmp_path: Path, vehicle_sim: int)
     assert clock["data"]["median_offset_s"]["a2"] == pytest.approx(1.5, abs=0.3)
     assert proc.returncode == 1  # the warning keeps it from passing ...
     assert doc["ok"] is False
+
+
+def test_security_check_fails_without_keys_or_signing_unless_insecure(tmp_path: Path) -> None:
+    """The shipped a1.toml asks for keys, MAVLink signing and a pinned sysid."""
+    from agent.config import load_config
+    from agent.preflight import Check
+    from agent.preflight_security import check_security
+    from protocol.pki import init_ca, issue
+
+    def check(text: str) -> Check:
+        p = tmp_path / "a1.toml"
+        p.write_text(text)
+        return check_security(load_config(p), Check, PASS, WARN, FAIL)
+
+    shipped = (ROOT / "deploy" / "config" / "a1.toml").read_text()
+    c = check(shipped)  # no /etc/pfleet/keys on this machine
+    assert c.status == FAIL and "a1" in c.detail and c.fix
+    keys = tmp_path / "keys"
+    init_ca(keys)
+    issue(keys, "a1", "agent")
+    ours = shipped.replace("/etc/pfleet/keys", str(keys))
+    assert check(ours).status == PASS, check(ours).detail
+    unsigned = re.sub(r"^signing_key_file = .*\n", "", ours, flags=re.M)
+    assert check(unsigned).status == FAIL and "signing" in check(unsigned).detail
+    unpinned = re.sub(r"^sysid = .*\n", "", ours, flags=re.M)
+    assert check(unpinned).status == FAIL and "sysid" in check(unpinned).detail
+    bench = re.sub(r"^\[security\].*", "[security]\ninsecure = true\n", unsigned,
+                   flags=re.M | re.S)
+    assert check(bench).status == WARN and "INSECURE" in check(bench).detail

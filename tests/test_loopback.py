@@ -50,18 +50,32 @@ def test_schedule_option() -> None:
             parse_schedule(bad, ["a1", "a2"])
 
 
+def test_insecure_plan_is_plain_tcp_and_says_so(tmp_path: Path) -> None:
+    m = with_agents(sim.missions.load(1), 2)
+    fleet = plan(m, tmp_path, seed=5, particles=700, view="none", duration=10.0, insecure=True)
+    assert all(e.startswith("tcp/127.0.0.1:") for e in fleet.endpoints.values())
+    assert not (tmp_path / "keys").exists()
+    assert "--insecure" in next(p for p in fleet.procs if p.name == "base").argv
+    cfg = parse_config(tomllib.loads((tmp_path / "config" / "a1.toml").read_text()), tmp_path)
+    assert cfg.security.insecure
+
+
 def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
     m = with_agents(sim.missions.load(3), 4)
     fleet = plan(m, tmp_path, seed=5, particles=700, view="none", duration=10.0)
     names = [p.name for p in fleet.procs]
     assert names.count("base") == 1 and sum(n.startswith("sim-") for n in names) == 5
     assert len(set(fleet.endpoints.values())) == 6  # one port per process
-    assert all(e.startswith("tcp/127.0.0.1:") for e in fleet.endpoints.values())
+    # secure by default: mutual TLS with a throwaway fleet CA in the run dir
+    assert all(e.startswith("tls/127.0.0.1:") for e in fleet.endpoints.values())
+    assert (tmp_path / "keys" / "roster.json").exists() and fleet.keys == tmp_path / "keys"
+    assert "--keys" in next(p for p in fleet.procs if p.name == "base").argv
     for v in m.vehicles:
         cfg = parse_config(tomllib.loads((tmp_path / "config" / f"{v.id}.toml").read_text()),
                            tmp_path)
         assert cfg.vehicle.id == v.id and cfg.vehicle.role == v.role
         assert not cfg.zenoh.multicast_scouting and len(cfg.zenoh.connect) == 5
+        assert cfg.security.keys_dir == tmp_path / "keys" and not cfg.security.insecure
         if v.role == "agent":
             assert [f.name for f in cfg.filters] == ["pf", "pf-spread", "bayes"]
             assert cfg.filter("pf").params["M"] == 700

@@ -4,9 +4,10 @@ Two labs run side by side (one lab per variant, so the plain and the TLS case sh
 run's wall time): hosts ``base``, ``a1``, ``a2``, ``t`` at the lab's own addresses, and
 in ``a1`` and ``a2`` a real ``pfleet vehicle-sim`` (the autopilot, on the namespace's
 own 127.0.0.1) plus ``pfleet agent`` with the shipped ``deploy/config/<id>.toml`` and the
-shipped Zenoh config, ``deploy/zenoh/peer-wifi.json5`` (plain) or ``peer-tls.json5``
-(mutual TLS, certificates made by deploy/README.md's own commands), only the reference
-addresses (and, for TLS, the key paths) replaced. Test-only edits: the autopilot
+shipped Zenoh config, ``deploy/zenoh/peer-wifi.json5``: as shipped (mutual TLS, access
+control, signed commands, MAVLink signing; fleet keys made as deploy/README.md says) or
+in the insecure bench mode (plain TCP), only the reference addresses (and the key paths)
+replaced. Test-only edits: the autopilot
 endpoint and small particle counts. ``base`` and ``t`` stay empty (nothing listens:
 their endpoints refuse, as a powered-off host's would not, which only makes the
 agents' retries cheaper).
@@ -43,7 +44,6 @@ Figures measured here: docs/reconnect.md (``pytest -s`` prints them).
 from __future__ import annotations
 
 import shutil
-import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
@@ -57,9 +57,10 @@ from tests.netns_lab import (
     Procs,
     cut_unavailable_reason,
     deploy_vehicle_config,
+    deploy_zenoh_config,
+    fleet_keys,
     read_records,
 )
-from tests.test_deploy_tls import _readme_ca_commands
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -96,28 +97,6 @@ class Run:
         return self.dir / "run"
 
 
-def _make_certs(root: Path) -> Path:
-    """deploy/README.md's fleet-CA commands, run as written."""
-    r = subprocess.run(["bash", "-ec", _readme_ca_commands()], cwd=root, capture_output=True,
-                       text=True, timeout=180)
-    assert r.returncode == 0, r.stderr
-    return root / "fleet-ca"
-
-
-def _zenoh_config(run: Run, host: str, ca: Path | None) -> str:
-    name = "peer-tls.json5" if ca is not None else "peer-wifi.json5"
-    text = (DEPLOY / "zenoh" / name).read_text()
-    proto = "tls" if ca is not None else "tcp"
-    for h, ref in REFERENCE.items():
-        text = text.replace(f'"{proto}/{ref}:', f'"{proto}/{run.lab.address[h]}:')
-    assert "192.168.50." not in text.split("{", 1)[1], "every reference address replaced"
-    if ca is not None:
-        text = text.replace("/etc/pfleet/tls/ca.pem", str(ca / "ca.pem"))
-        text = text.replace("/etc/pfleet/tls/vehicle.key", str(ca / f"{host}.key"))
-        text = text.replace("/etc/pfleet/tls/vehicle.pem", str(ca / f"{host}.pem"))
-    return text
-
-
 def _start(run: Run, procs: Procs, ca: Path | None) -> None:
     from agent.geo import LocalFrame
     from basestation.mission import load as load_mission
@@ -127,13 +106,15 @@ def _start(run: Run, procs: Procs, ca: Path | None) -> None:
     for vid in AGENTS:
         host_dir = run.dir / vid
         host_dir.mkdir(parents=True)
-        (host_dir / "zenoh.json5").write_text(_zenoh_config(run, vid, ca))
-        (host_dir / f"{vid}.toml").write_text(deploy_vehicle_config(vid, NUM_PARTICLES))
+        (host_dir / "zenoh.json5").write_text(deploy_zenoh_config(run.lab, ca))
+        (host_dir / f"{vid}.toml").write_text(deploy_vehicle_config(
+            vid, NUM_PARTICLES, run.lab, ca, run.dir / "state"))
         v = mission.vehicle(vid)
         lat, lon = (float(x) for x in frame.to_latlon(*v.start))
         procs.start(f"{run.variant}-sim-{vid}", vid, [
             "vehicle-sim", "--id", vid, "--sysid", str(v.sysid), "--mavlink",
-            "udpout:127.0.0.1:14550", "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}"])
+            "udpout:127.0.0.1:14550", "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}",
+            *(["--signing-key-file", str(ca / f"{vid}.mavlink.key")] if ca else [])])
         procs.start(f"{run.variant}-{vid}", vid, [
             "agent", "--config", str(host_dir / f"{vid}.toml"), "--run-dir", str(run.run_dir)])
 
@@ -189,7 +170,7 @@ def runs(tmp_path_factory) -> dict[str, Run]:
             ca = None
             for variant, lab in (("plain", plain), ("tls", tls)):
                 if variant == "tls":  # while the plain fleet starts up
-                    ca = _make_certs(root)
+                    ca = fleet_keys(root)
                 run = out[variant] = Run(variant, lab, root / variant)
                 run.dir.mkdir()
                 p = Procs(lab, run.dir)

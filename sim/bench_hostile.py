@@ -11,6 +11,7 @@ prints what plain ``msgpack.unpackb`` (no limits) allocates for the first payloa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -154,10 +155,8 @@ def unlimited_decode_mb(payload: bytes) -> float:
     import msgpack
 
     tracemalloc.start()
-    try:
+    with contextlib.suppress(Exception):  # a limit of its own: only the peak matters
         msgpack.unpackb(payload)
-    except Exception:  # noqa: BLE001 (a limit of its own; we only want the peak)
-        pass
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return peak / 2**20

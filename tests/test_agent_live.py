@@ -46,6 +46,7 @@ from protocol.messages import (
     VehicleState,
 )
 from protocol.pki import credentials_in, init_ca, issue
+from sim.bench_hostile import hostile_payloads, vm_hwm_kb
 
 pytestmark = pytest.mark.integration
 
@@ -464,31 +465,6 @@ def test_fuzzed_payloads_are_rejected_and_the_agent_keeps_estimating(fleet):
     assert "rejected" in f.log_text("a1")  # logged (rate-limited)
 
 
-def _vm_hwm_kb(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1])
-    raise AssertionError("no VmHWM")
-
-
-def hostile_payloads() -> list[bytes]:
-    """Maximal hostile payloads: each as large as Zenoh lets through (16 MiB), built to
-    expand on decode (empty maps, nested arrays within the per-container limits, a
-    bulk array beyond the bin limit), plus one over Zenoh's cap."""
-    mib16 = 16 * 1024 * 1024
-    n = mib16 - 16
-    flat = b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n  # one array of 16 M empty maps
-    inner = b"\xdc" + (10_000).to_bytes(2, "big") + b"\x80" * 10_000
-    k = (mib16 - 64) // len(inner)
-    nested = b"\xdd" + k.to_bytes(4, "big") + inner * k  # arrays of 10,000 empty maps
-    big_bin = msgpack.packb({"v": 2, "t": "particle_subset", "sender": "a2", "filter": "pf",
-                             "time": 1.0, "total": 1, "particles": {
-                                 "dtype": "<f4", "shape": [mib16 // 8 - 64, 2],
-                                 "data": b"\0" * (mib16 - 512)}})
-    over_cap = b"\x80" * (mib16 + 1024 * 1024)
-    return [flat, nested, big_bin, over_cap]
-
-
 def test_maximal_hostile_payloads_cost_bounded_memory_and_tracking_goes_on(fleet):
     """An insider (a2's identity) floods a1 with 16 MiB decode bombs on its gossip key."""
     f, probe = fleet
@@ -498,13 +474,13 @@ def test_maximal_hostile_payloads_cost_bounded_memory_and_tracking_goes_on(fleet
         pub = as_a2.publisher(probe.keys.particles("a2", "pf"))
         time.sleep(1.0)  # the session joins the mesh
         h0 = probe.next_health("a1")
-        hwm0 = _vm_hwm_kb(pid)
+        hwm0 = vm_hwm_kb(pid)
         for i in range(N_HOSTILE):
             pub.put(payloads[i % len(payloads)])
         time.sleep(1.0)
         h1 = probe.next_health("a1")
         h1 = probe.next_health("a1")
-    hwm1 = _vm_hwm_kb(pid)
+    hwm1 = vm_hwm_kb(pid)
     rejected = h1.counters.get("inbox.rejected.particles", 0) - \
         h0.counters.get("inbox.rejected.particles", 0)
     # the 3 of 4 under Zenoh's cap reach decode and are rejected (drop-on-congestion
@@ -513,9 +489,10 @@ def test_maximal_hostile_payloads_cost_bounded_memory_and_tracking_goes_on(fleet
     grew_mb = (hwm1 - hwm0) / 1024
     print(f"a1 peak RSS {hwm0 / 1024:.0f} MB -> {hwm1 / 1024:.0f} MB after {N_HOSTILE} "
           f"hostile 16 MiB payloads (+{grew_mb:.0f} MB)")
-    # without the pre-scan a 16 MiB array of empty maps alone costs ~1 GB; Zenoh's
-    # buffers plus one payload copy in decode are ~3 x 16 MiB
-    assert grew_mb < 150, grew_mb
+    # without the pre-scan one of these payloads alone costs 1.15 GB (plain msgpack);
+    # with it the peak is Zenoh's in-flight 16 MiB buffers: +47 to +450 MB measured
+    # (docs/security.md), so 600 MB separates the two with margin on a loaded machine
+    assert grew_mb < 600, grew_mb
     assert h1.counters["steps"] > h0.counters["steps"]
     probe.estimates.clear()
     probe.wait(lambda: all((a, "pf") in probe.estimates for a in ("a1", "a2")), 5.0,

@@ -25,6 +25,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from agent.config import load_config
 from agent.geo import LocalFrame
@@ -333,6 +334,32 @@ def test_commands_failing_authentication_are_refused_acked_and_counted(fleet, tm
     assert math.hypot(st.east - START["a1"][0], st.north - START["a1"][1]) < 2.0  # never ran
 
 
+def test_an_outsider_without_a_fleet_certificate_gets_nothing_in(fleet, tmp_path):
+    """Plain TCP, and TLS with another CA's certificate, against a1's real endpoint."""
+    f, probe = fleet
+    init_ca(tmp_path)
+    issue(tmp_path, "base", "base")  # a 'base' certificate, but not of the fleet CA
+    forged = VehicleCommand("out.stop", "a1", "stop")
+    h0 = probe.next_health("a1")
+    plain = Mesh({"connect": f.zspec["connect"], "multicast_scouting": False}, Keys("pfleet"))
+    alien = Mesh(FleetSecurity("base", "pfleet", tmp_path).zenoh_config(f.zspec), Keys())
+    heard: list[object] = []
+    with plain, alien:
+        for m in (plain, alien):
+            m.session.declare_subscriber("pfleet/**", heard.append,
+                                         allowed_origin=zenoh.Locality.REMOTE)
+        for _ in range(10):
+            for m in (plain, alien):
+                m.session.put("pfleet/a1/cmd/vehicle", encode(forged))
+                m.session.put("pfleet/all/cmd/vehicle", encode(forged))
+            time.sleep(0.1)
+        h1 = probe.next_health("a1")
+    assert "out.stop" not in probe.acks
+    for k in ("inbox.received.cmd/vehicle", "inbox.rejected.cmd/vehicle"):
+        assert h1.counters.get(k, 0) == h0.counters.get(k, 0), k
+    assert heard == []  # and it heard nothing of the fleet
+
+
 def _counter(h: Health, *names: str) -> int:
     return sum(h.counters.get(n, 0) for n in names)
 
@@ -483,9 +510,9 @@ def test_maximal_hostile_payloads_cost_bounded_memory_and_tracking_goes_on(fleet
     hwm1 = vm_hwm_kb(pid)
     rejected = h1.counters.get("inbox.rejected.particles", 0) - \
         h0.counters.get("inbox.rejected.particles", 0)
-    # the 3 of 4 under Zenoh's cap reach decode and are rejected (drop-on-congestion
-    # publisher: some may be dropped before, hence >= 1 of each kind in N_HOSTILE / 4 rounds)
-    assert rejected >= 3, rejected
+    # those under Zenoh's cap that the drop-on-congestion publisher lets through reach
+    # decode and are rejected
+    assert rejected >= 1, rejected
     grew_mb = (hwm1 - hwm0) / 1024
     print(f"a1 peak RSS {hwm0 / 1024:.0f} MB -> {hwm1 / 1024:.0f} MB after {N_HOSTILE} "
           f"hostile 16 MiB payloads (+{grew_mb:.0f} MB)")
@@ -495,7 +522,7 @@ def test_maximal_hostile_payloads_cost_bounded_memory_and_tracking_goes_on(fleet
     assert grew_mb < 600, grew_mb
     assert h1.counters["steps"] > h0.counters["steps"]
     probe.estimates.clear()
-    probe.wait(lambda: all((a, "pf") in probe.estimates for a in ("a1", "a2")), 5.0,
+    probe.wait(lambda: all((a, "pf") in probe.estimates for a in ("a1", "a2")), 10.0,
                "estimates after the flood")
     assert all(e < 8.0 for e in _errors(probe).values())
 

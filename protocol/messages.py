@@ -37,16 +37,6 @@ LINK_ACTIONS = ("apply", "clear")
 MAX_CERT_BYTES = 4096
 
 
-def _check_auth(m: Any) -> None:
-    """The authentication fields of a command (protocol/README.md, "Signed commands")."""
-    m._set("issuer", "" if m.issuer == "" else c.ident("issuer", m.issuer))
-    m._set("issued", c.real("issued", m.issued))
-    m._set("seq", c.integer("seq", m.seq, 0, 2**63 - 1))
-    m._set("expires", c.real("expires", m.expires))
-    m._set("cert", c.blob("cert", m.cert, MAX_CERT_BYTES))
-    m._set("sig", c.blob("sig", m.sig, 64))
-
-
 def _bulk(dtype: str) -> Any:
     """Field marker: a bulk array sent as typed little-endian binary."""
     return field(metadata={"bulk": dtype})
@@ -75,6 +65,33 @@ class Message:
         return True
 
     __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class SignedCommand(Message):
+    """Base of the commands (Mission, VehicleCommand, LinkCommand): their signature fields.
+
+    Keyword-only, so they follow each command's own fields; all empty/zero = unsigned
+    (schema v2, protocol/README.md "Signed commands"; made by protocol/auth.py).
+    """
+
+    # signed commands (schema v2; all empty/zero = unsigned): protocol/README.md
+    issuer: str = ""  # id of the issuing identity (its certificate's CN)
+    issued: float = 0.0  # issue time, Unix s on the issuer's clock
+    seq: int = 0  # per-issuer sequence, strictly increasing across restarts
+    expires: float = 0.0  # not valid after this Unix time
+    cert: bytes = b""  # the issuer's certificate (DER), issued by the fleet CA
+    sig: bytes = b""  # Ed25519 signature (protocol/auth.py)
+
+
+def _check_auth(m: Any) -> None:
+    """The authentication fields of a command (protocol/README.md, "Signed commands")."""
+    m._set("issuer", "" if m.issuer == "" else c.ident("issuer", m.issuer))
+    m._set("issued", c.real("issued", m.issued))
+    m._set("seq", c.integer("seq", m.seq, 0, 2**63 - 1))
+    m._set("expires", c.real("expires", m.expires))
+    m._set("cert", c.blob("cert", m.cert, MAX_CERT_BYTES))
+    m._set("sig", c.blob("sig", m.sig, 64))
 
 
 @dataclass(frozen=True, eq=False)
@@ -239,20 +256,13 @@ class Estimate(Message):
 
 
 @dataclass(frozen=True, eq=False)
-class Mission(Message):
+class Mission(SignedCommand):
     """A mission document (the parsed mission TOML as plain types) and its identity."""
 
     TYPE: ClassVar[str] = "mission"
     mission_id: str
     version: int
     document: dict = field(default_factory=dict)
-    # signed commands (schema v2; all empty/zero = unsigned): protocol/README.md
-    issuer: str = ""  # id of the issuing identity (its certificate's CN)
-    issued: float = 0.0  # issue time, Unix s on the issuer's clock
-    seq: int = 0  # per-issuer sequence, strictly increasing across restarts
-    expires: float = 0.0  # not valid after this Unix time
-    cert: bytes = b""  # the issuer's certificate (DER), issued by the fleet CA
-    sig: bytes = b""  # Ed25519 signature (protocol/auth.py)
 
     def __post_init__(self) -> None:
         self._set("mission_id", c.ident("mission_id", self.mission_id))
@@ -296,7 +306,7 @@ def _check_command_params(kind: str, p: dict) -> None:
 
 
 @dataclass(frozen=True, eq=False)
-class VehicleCommand(Message):
+class VehicleCommand(SignedCommand):
     """A command to one vehicle, relayed to its autopilot and acknowledged (CommandAck).
 
     params by kind: goto ``{east, north}`` or ``{lat, lon}`` [+ ``speed``];
@@ -310,13 +320,6 @@ class VehicleCommand(Message):
     target: str  # vehicle id
     kind: str
     params: dict = field(default_factory=dict)
-    # signed commands (schema v2; all empty/zero = unsigned): protocol/README.md
-    issuer: str = ""  # id of the issuing identity (its certificate's CN)
-    issued: float = 0.0  # issue time, Unix s on the issuer's clock
-    seq: int = 0  # per-issuer sequence, strictly increasing across restarts
-    expires: float = 0.0  # not valid after this Unix time
-    cert: bytes = b""  # the issuer's certificate (DER), issued by the fleet CA
-    sig: bytes = b""  # Ed25519 signature (protocol/auth.py)
 
     def __post_init__(self) -> None:
         self._set("command_id", c.ident("command_id", self.command_id))
@@ -328,7 +331,7 @@ class VehicleCommand(Message):
 
 
 @dataclass(frozen=True, eq=False)
-class LinkCommand(Message):
+class LinkCommand(SignedCommand):
     """Set (``apply``) or remove (``clear``) link-loss emulation on directed links.
 
     ``spec`` is the link spec of docs/conventions.md, normalised by
@@ -340,13 +343,6 @@ class LinkCommand(Message):
     command_id: str
     spec: dict
     action: str = "apply"
-    # signed commands (schema v2; all empty/zero = unsigned): protocol/README.md
-    issuer: str = ""  # id of the issuing identity (its certificate's CN)
-    issued: float = 0.0  # issue time, Unix s on the issuer's clock
-    seq: int = 0  # per-issuer sequence, strictly increasing across restarts
-    expires: float = 0.0  # not valid after this Unix time
-    cert: bytes = b""  # the issuer's certificate (DER), issued by the fleet CA
-    sig: bytes = b""  # Ed25519 signature (protocol/auth.py)
 
     def __post_init__(self) -> None:
         self._set("command_id", c.ident("command_id", self.command_id))

@@ -124,8 +124,12 @@ def test_duplicate_gossip_key_rejected():
 def test_zenoh_file_is_exclusive(tmp_path):
     ok = parse_config(_with("zenoh", {"config_file": "z.json5"}), tmp_path)
     assert ok.zenoh.config_file == tmp_path / "z.json5"
-    bad = _with("zenoh", {"config_file": "z.json5", "listen": ["tcp/127.0.0.1:1"]})
-    with pytest.raises(ConfigError, match="^zenoh.listen: cannot be combined"):
+    # listen may join the file: one shared zenoh.json5, each host on its own address
+    own = parse_config(_with("zenoh", {"config_file": "z.json5",
+                                       "listen": ["tls/10.0.0.1:7447"]}), tmp_path)
+    assert own.zenoh.listen == ("tls/10.0.0.1:7447",)
+    bad = _with("zenoh", {"config_file": "z.json5", "connect": ["tcp/127.0.0.1:1"]})
+    with pytest.raises(ConfigError, match="^zenoh.connect: cannot be combined"):
         parse_config(bad)
 
 

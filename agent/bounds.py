@@ -3,7 +3,8 @@
 A VehicleCommand that passed authentication must also stay inside the mission:
 
 * every speed (``speed``, each of ``speeds``) in (0, max speed]; the max speed is the
-  mission document's ``mission.max_speed`` if it sets one, else :data:`DEFAULT_MAX_SPEED`;
+  mission document's ``mission.max_speed`` if it carries one (the mission schema has no
+  such key yet), else :data:`DEFAULT_MAX_SPEED`;
 * every point (goto, station_keep, waypoints; local east/north or global lat/lon turned
   local with the vehicle's datum) inside the **geofence**: the mission's search area
   (``area``, the agent config's ``[area]`` until a mission arrives) grown by

@@ -145,19 +145,29 @@ class BaseStation:
             self.tracker.on_ack(msg, now)
         elif kind == "state":
             self.tracker.on_state(msg.vehicle, msg.east, msg.north)
-        elif kind == "cmd/link" and isinstance(msg, LinkCommand):
+        elif (kind == "cmd/link" and isinstance(msg, LinkCommand)
+              and not self._unverified("link", item, msg)):
             self._external_link(msg, now)
 
     def _forged_ack(self, item: Any, msg: Any) -> bool:
         """Count and drop an ack that is not signed by the vehicle it names; True if so."""
-        reason = self.security.check_ack(item.payload, msg) if self.security else None
+        return self._unverified("ack", item, msg)
+
+    def _unverified(self, what: str, item: Any, msg: Any) -> bool:
+        """Count (``auth.bad_<what>.<reason>``) and drop an ack not signed by the vehicle it
+        names, or a heard link command a vehicle would refuse; True if so."""
+        if self.security is None:
+            return False
+        check = self.security.check_ack if what == "ack" else self.security.check_command
+        reason = check(item.payload, msg)
         if reason is None:
             return False
-        k = f"auth.bad_ack.{reason}"
+        k = f"auth.bad_{what}.{reason}"
         self.auth_counters[k] = self.auth_counters.get(k, 0) + 1
         if self.auth_counters[k] in (1, 10, 100, 1000):
-            self.events.append(f"{time.strftime('%H:%M:%S')} ack for {msg.sender} thrown "
-                               f"away: {reason}")
+            who = msg.sender if what == "ack" else msg.command_id
+            self.events.append(f"{time.strftime('%H:%M:%S')} {what} {who} thrown away: "
+                               f"{reason}")
         return True
 
     def _external_link(self, msg: LinkCommand, now: float) -> None:

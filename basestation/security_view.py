@@ -38,9 +38,10 @@ def security_lines(health: Mapping[str, tuple[float, Any]], base_insecure: bool,
             refused.append(f"{proc} " + ",".join(f"{k} {n}" for k, n in sorted(r.items())))
     if refused:
         lines.append("refused commands: " + "; ".join(refused))
-    forged = {k.removeprefix("auth.bad_ack."): v for k, v in base_counters.items()
-              if k.startswith("auth.bad_ack.")}
-    if forged:
-        lines.append("acks thrown away: " + ", ".join(f"{k} {n}" for k, n in
-                                                      sorted(forged.items())))
+    for what in ("ack", "link"):
+        forged = {k.removeprefix(f"auth.bad_{what}."): v for k, v in base_counters.items()
+                  if k.startswith(f"auth.bad_{what}.")}
+        if forged:
+            lines.append(f"{what}s thrown away: " + ", ".join(
+                f"{k} {n}" for k, n in sorted(forged.items())))
     return lines

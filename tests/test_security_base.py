@@ -61,6 +61,22 @@ def test_only_acks_signed_by_the_named_vehicle_count(keys):
     assert "INSECURE" not in frame
 
 
+def test_heard_link_commands_show_only_when_a_vehicle_would_accept_them(keys):
+    from protocol.auth import sign_command
+    from protocol.messages import LinkCommand
+
+    base = _base(keys)
+    k = base.keys.link_command("a1")
+    spec = {"links": ["*"], "model": "dropout", "duration": 5.0}
+    forged = sign_command(LinkCommand("x.a1", spec), credentials_in(keys, "a2"), 1)
+    base.handle(Received(k, encode(forged), forged, 0), now=1.0)
+    assert base.external == {} and base.auth_counters == {"auth.bad_link.wrong_role": 1}
+    genuine = sign_command(LinkCommand("d.a1", spec), credentials_in(keys, "base"), 2)
+    base.handle(Received(k, encode(genuine), genuine, 0), now=1.0)
+    assert "d" in base.external
+    assert "links thrown away: wrong_role 1" in base.frame(2.0)
+
+
 def test_view_flags_insecure_processes_and_refusals(keys):
     base = _base(keys, insecure=True)
     h = Health("a1", "agent", 1.0, {"auth.refused.replayed": 2, "auth.refused.unsigned": 1},

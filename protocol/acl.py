@@ -10,9 +10,10 @@ receiver decides. Per role, a peer ``X`` may put / declare liveliness tokens on:
 * ``base``:   ``P/X/**`` and ``P/*/cmd/**`` (the only role that commands vehicles)
 * ``tool``:   ``P/X/health`` and ``P/*/cmd/link`` (``pfleet dropout``: link commands only)
 
-plus its liveliness token ``P/X/alive/**``. Every fleet member may subscribe to
-``P/**`` and query liveliness. A peer whose certificate CN is not in the roster (or
-that has no certificate) matches no subject and gets the default: deny.
+plus its liveliness token ``P/X/alive/**``; an ``observer`` nothing at all. Every fleet
+member may subscribe to ``P/**`` and query liveliness. A peer whose certificate CN is
+not in the roster (or that has no certificate) matches no subject and gets the default:
+deny.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any
 from ._check import choice, ident
 from .errors import MessageError
 
-ROLES = ("agent", "target", "base", "tool")
+ROLES = ("agent", "target", "base", "tool", "observer")
 
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
@@ -42,6 +43,8 @@ def own_keys(prefix: str, id_: str, role: str) -> list[str]:
         return [f"{p}/**", f"{prefix}/*/cmd/**"]
     if role == "tool":
         return [f"{p}/health", f"{prefix}/*/cmd/link"]
+    if role == "observer":
+        return []
     raise ValueError(f"unknown role {role!r}")
 
 
@@ -65,6 +68,8 @@ def access_control(prefix: str, roster: Mapping[str, str]) -> dict[str, Any]:
     ]
     for i in ids:
         subjects.append({"id": f"id:{i}", "cert_common_names": [i]})
+        if not own_keys(prefix, i, roster[i]):
+            continue  # an observer: it may listen (policy "fleet"), never put
         rules.append({"id": f"put:{i}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "delete"],
                       "key_exprs": own_keys(prefix, i, roster[i])})

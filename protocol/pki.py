@@ -4,7 +4,7 @@ One Ed25519 key per identity serves both mutual TLS on the Zenoh mesh (rustls in
 eclipse-zenoh 1.10 accepts Ed25519 certificates: ``tests/test_security_pki.py``) and the
 signatures on commands and acknowledgements (:mod:`protocol.auth`).
 
-A certificate's subject is ``CN=<id>, OU=<role>`` (role one of ``agent|target|base|tool``),
+A certificate's subject is ``CN=<id>, OU=<role>`` (role one of :data:`ROLES`),
 its SAN ``DNS:<id>``; it is issued directly by the fleet CA. Directory layout
 (``pfleet keys``, deploy/README.md)::
 
@@ -32,8 +32,9 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from ._check import ident
 from .errors import MessageError
 
-#: Roles an identity may have (the same as a process's role on the mesh).
-ROLES = ("agent", "target", "base", "tool")
+#: Roles an identity may have: a process's role on the mesh, or ``observer`` (a process
+#: that only listens, e.g. loopback's simulated DoA receivers; it may publish nothing).
+ROLES = ("agent", "target", "base", "tool", "observer")
 #: Roles whose identities get a MAVLink 2 signing key (they drive a vehicle).
 VEHICLE_ROLES = ("agent", "target")
 #: The fleet roster ({id: role}) beside the certificates: the ACL generator's input.

@@ -161,6 +161,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
     p.add_argument("--no-multicast-scouting", action="store_true")
+    p.add_argument("--keys", default=None, metavar="DIR",
+                   help="fleet keys with identity doa-sim (role observer); or --insecure")
+    p.add_argument("--insecure", action="store_true", help="plain TCP (bench)")
     p.add_argument("--http", default=None, metavar="HOST:PORT",
                    help="serve /<agent>/DOA_value.html here (KrakenSDR format)")
     p.add_argument("--net", action="append", default=[], metavar="AGENT=HOST:PORT",
@@ -206,6 +209,13 @@ def main(argv: list[str] | None = None) -> int:
     spec: dict[str, Any] = {"mode": "peer", "listen": a.listen, "connect": a.connect,
                             "multicast_scouting": not a.no_multicast_scouting}
     keys = Keys(a.prefix)
+    from protocol.fleet_security import FleetSecurity, SecurityError
+
+    try:
+        conf = FleetSecurity("doa-sim", a.prefix, a.keys, None, a.insecure).zenoh_config(spec)
+    except SecurityError as e:
+        print(f"pfleet doa-sim: {e}", file=sys.stderr)
+        return 2
     try:
         srv = sim.serve_http(*http_addr) if http_addr else None
     except OSError as e:
@@ -214,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     inbox = Inbox(maxlen=10_000)
     try:
-        with Mesh(spec, keys) as mesh:
+        with Mesh(conf, keys) as mesh:
             mesh.subscribe(keys.state(), inbox)
             while not stop.is_set():
                 for item in inbox.drain(1000):

@@ -121,6 +121,7 @@ def make_fleet_keys(m: Mission, run_dir: Path) -> Path:
         issue(keys, v.id, v.role)
     issue(keys, "base", "base")
     issue(keys, "tool", "tool")  # pfleet dropout --run-dir
+    issue(keys, "doa-sim", "observer")  # --sensor krakensdr|net: it only listens
     return keys
 
 
@@ -192,7 +193,8 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
         doa_listen = f"tcp/127.0.0.1:{free_port()}"
         fleet.procs.append(Proc("doa-sim", _pfleet("doa-sim", *real.args(
             m.target.id, agent_ids, m.prefix, doa_listen, list(fleet.endpoints.values()),
-            seed + 2000)), logs / "doa-sim.log", "doa-sim"))
+            seed + 2000), *(["--insecure"] if keys is None else ["--keys", str(keys)])),
+            logs / "doa-sim.log", "doa-sim"))
     base_args = ["base", "--mission", str(mission_file), "--run-dir", str(run_dir),
                  "--listen", fleet.endpoints["base"], "--no-multicast-scouting",
                  "--view", view]

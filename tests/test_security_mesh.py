@@ -22,7 +22,8 @@ from protocol.mesh import make_config
 from protocol.mesh_security import use_tls
 from protocol.pki import init_ca, issue
 
-ROSTER = {"base": "base", "a1": "agent", "a2": "agent", "t": "target", "tool": "tool"}
+ROSTER = {"base": "base", "a1": "agent", "a2": "agent", "t": "target", "tool": "tool",
+          "obs": "observer"}
 P = "pfleet"
 
 
@@ -90,6 +91,8 @@ def test_only_the_roster_acting_in_its_role_reaches_a_vehicle(keys):
         ("t", f"{P}/t/state", True),
         ("t", f"{P}/t/bearing", False),  # the target: only its state (and acks, health)
         ("t", f"{P}/t/filter/pf/particles", False),
+        ("obs", f"{P}/obs/state", False),  # an observer only listens
+        ("obs", f"{P}/a1/cmd/link", False),
         ("intruder", f"{P}/intruder/state", False),  # fleet CA, but not in the roster
         ("intruder", f"{P}/a1/cmd/vehicle", False),
     ]

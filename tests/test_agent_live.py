@@ -457,7 +457,8 @@ def test_fuzzed_payloads_are_rejected_and_the_agent_keeps_estimating(fleet):
             cache: dict[str, object] = {}
 
             def put(key, data, command=False, m=m, cache=cache):
-                pub = cache.get(key) or cache.setdefault(key, m.publisher(key))
+                # reliable: a congested drop-on-full publisher could lose a whole key's share
+                pub = cache.get(key) or cache.setdefault(key, m.publisher(key, command=True))
                 pub.put(data)
             pubs[who] = put
         time.sleep(1.0)  # the two sessions join the mesh

@@ -43,7 +43,6 @@ Figures measured here: docs/reconnect.md (``pytest -s`` prints them).
 
 from __future__ import annotations
 
-import shutil
 import threading
 import time
 from dataclasses import dataclass, field
@@ -158,8 +157,6 @@ def runs(tmp_path_factory) -> dict[str, Run]:
     reason = cut_unavailable_reason()
     if reason is not None:
         pytest.skip(f"network-namespace outages unavailable: {reason}")
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl not found (the TLS variant needs a fleet CA)")
     from basestation.summary import summarize
 
     root = tmp_path_factory.mktemp("outage")

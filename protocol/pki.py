@@ -68,6 +68,16 @@ class Credentials:
     ca: x509.Certificate
 
 
+def _check_identity(name: str, id_: str, role: str) -> None:
+    """PkiError unless ``id_`` is a key-expression chunk and ``role`` one of ROLES."""
+    try:
+        ident(name, id_)
+    except MessageError as e:
+        raise PkiError(str(e)) from None
+    if role not in ROLES:
+        raise PkiError(f"role: expected one of {ROLES}, got {role!r}")
+
+
 def _now() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
 
@@ -124,12 +134,7 @@ def load_ca(directory: Path | str) -> tuple[x509.Certificate, ed25519.Ed25519Pri
 
 def issue(directory: Path | str, id_: str, role: str, days: int = CERT_DAYS) -> list[Path]:
     """Issue ``<id>.pem`` / ``<id>.key`` (and ``<id>.mavlink.key`` for vehicles); paths."""
-    try:
-        ident("id", id_)
-    except MessageError as e:
-        raise PkiError(str(e)) from None
-    if role not in ROLES:
-        raise PkiError(f"role: expected one of {ROLES}, got {role!r}")
+    _check_identity("id", id_, role)
     d = Path(directory)
     ca, ca_key = load_ca(d)
     if ca_key is None:
@@ -184,12 +189,7 @@ def identity_of(cert: x509.Certificate, ca: x509.Certificate,
     if len(cns) != 1 or len(ous) != 1:
         raise PkiError("certificate subject must have one CN (id) and one OU (role)")
     cn, role = str(cns[0].value), str(ous[0].value)
-    try:
-        ident("CN", cn)
-    except MessageError as e:
-        raise PkiError(str(e)) from None
-    if role not in ROLES:
-        raise PkiError(f"certificate role {role!r} is not one of {ROLES}")
+    _check_identity("certificate CN", cn, role)
     key = cert.public_key()
     if not isinstance(key, ed25519.Ed25519PublicKey):
         raise PkiError("certificate key is not Ed25519")

@@ -55,7 +55,7 @@ def test_the_tuning_is_what_the_issue_measured() -> None:
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
 def test_every_shipped_config_carries_the_tuning(path: Path) -> None:
-    assert len(SHIPPED) >= 4
+    assert len(SHIPPED) >= 3  # peer-wifi (TLS), peer-multicast, router-base
     conf = zenoh.Config.from_file(str(path))  # Zenoh's own parser: unknown keys raise
     assert tuned(conf) == WANT
     # make_config keeps it as it is (nothing to add)

@@ -72,6 +72,8 @@ _DRAIN_BATCH = 2000
 _REJECT_LOG_S = 5.0
 #: ... and at most this many ``local/{id}/reject`` records per second.
 _REJECT_RECORDS_PER_S = 5
+#: distinct senders counted per link (``link.<sender>.ok|lost``); bounds the Health map
+_LINK_SENDERS_MAX = 64
 
 
 class RateLimiter:
@@ -152,6 +154,7 @@ class AgentNode:
         self._reject_records: list[float] = []
         self._pubs: dict[str, Any] = {}
         self._link_cmds: dict[str, tuple[bool, str]] = {}
+        self._link_senders: set[str] = set()
         self._log: LogWriter | None = None
         self._mesh: Any = None
         self._vehicle: Any = None
@@ -236,6 +239,7 @@ class AgentNode:
         fed = feed(self.core, self.keys, item.key, msg, t)
         if fed.verdict is not None:
             kind = _kind_of(msg)
+            self._count_link(fed.sender, fed.verdict.accepted)
             if fed.verdict.accepted:
                 self.counters.inc(f"consensus_in.{kind}")
             else:
@@ -243,6 +247,16 @@ class AgentNode:
                 self._record(local_topic(self.id, LOCAL_DROP), {
                     "sender": fed.sender, "filter": fed.filter, "reason": fed.verdict.reason,
                     "kind": kind}, t_ns)
+
+    def _count_link(self, sender: str | None, accepted: bool) -> None:
+        """Per directed link ``sender>self`` counters (the base station's link matrix)."""
+        if sender is None or sender == self.id:
+            return
+        if sender not in self._link_senders:
+            if len(self._link_senders) >= _LINK_SENDERS_MAX:
+                return
+            self._link_senders.add(sender)
+        self.counters.inc(f"link.{sender}.{'ok' if accepted else 'lost'}")
 
     def _vehicle_command(self, cmd: VehicleCommand, t_ns: int) -> None:
         if cmd.target not in (self.id, "all"):

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import shutil
 import sys
 import time
@@ -33,14 +34,16 @@ from basestation.layout import with_agents
 from basestation.mission import MissionError, load
 from basestation.monitor import Monitor
 from basestation.tracker import CommandTracker
-from basestation.view import ViewInput, render
+from basestation.view import ViewInput, render, tty_frame
+from basestation.web.hook import WebHook, add_web_args
 from protocol import Health, Keys, LinkCommand, Message
 from protocol.peers import PeerWatch
+
+logger = logging.getLogger("pfleet.base")
 
 LOOP_S = 0.05
 VIEW_S = 1.0
 HEALTH_S = 1.0
-CLEAR = "\x1b[H\x1b[2J"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -65,6 +68,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="stop after S seconds (default: run until Ctrl-C / SIGTERM)")
     p.add_argument("--no-schedule", action="store_true",
                    help="ignore the mission's dropout schedule")
+    p.add_argument("--log-level", default=None, type=str.upper,
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="events logged to stderr (journald): DEBUG, INFO, WARNING "
+                        "(default INFO; WARNING while a tty view owns the terminal)")
+    add_web_args(p)
     add_zenoh_args(p)
     return p.parse_args(argv)
 
@@ -101,6 +109,14 @@ class BaseStation:
         self.events: list[str] = []
         self.peers = PeerWatch("base", keys, lambda name, data, t_ns: self.log.write(
             f"local/{name}", data, log_time_ns=t_ns))  # real outages: protocol/peers.py
+        self.silent: set[str] = set()
+        self.web: WebHook | None = None
+
+    def note(self, text: str, level: int = logging.INFO) -> None:
+        """An event: logged (stderr / journald) and kept for the views."""
+        logger.log(level, "%s", text)
+        self.events.append(f"{time.strftime('%H:%M:%S')} {text}")
+        del self.events[:-50]
 
     def handle(self, item: Any, now: float) -> None:
         """One inbox item: record it and fold it into the picture."""
@@ -116,18 +132,21 @@ class BaseStation:
             if info is not None and info.kind == "alive":
                 self.monitor.on_alive(info.owner, item.alive)
                 self.tracker.on_alive(info.owner, item.alive, now)
-                self.events.append(f"{time.strftime('%H:%M:%S')} {info.owner} "
-                                   f"{'joined' if item.alive else 'LEFT'}")
+                self.note(f"{info.owner} {'joined' if item.alive else 'LEFT'}",
+                          logging.INFO if item.alive else logging.WARNING)
             return
         if item.message is None:
             self.log.write("local/rejected", {"key": item.key, "error": item.error or "",
                                               "size": len(item.payload)},
                            log_time_ns=item.recv_time_ns)
             self.monitor.on_reject(item.key, item.error or "")
+            logger.debug("rejected payload on %s: %s", item.key, item.error)
             return
         self.log.write(item.key, item.payload, log_time_ns=item.recv_time_ns)
         msg = item.message
         self.monitor.on_message(item.key, msg, now)
+        if self.web is not None:
+            self.web.on_message(item.key, msg, now)
         info = self.keys.parse(item.key)
         kind = info.kind if info else ""
         if kind == "ack":
@@ -149,7 +168,8 @@ class BaseStation:
                 self.external[k] = (w[0], min(w[1], now), w[2], w[3])
             return
         self.external[group] = (now, end, msg.spec, group.split(".")[0])
-        self.events.append(f"{time.strftime('%H:%M:%S')} link command {group} heard")
+        self.note(f"link command {group} heard: {msg.spec['model']} on "
+                  f"{','.join(msg.spec['links'])}" + (f" for {dur:g} s" if dur else ""))
 
     def tick(self, now: float) -> None:
         """Publish what is due; redraw the view when it is time."""
@@ -157,15 +177,32 @@ class BaseStation:
             with contextlib.suppress(Exception):  # a failed put is retried by the tracker
                 data = self.pubs.put(key, msg)
                 self.log.write(key, data)
-        self.events.extend(f"{time.strftime('%H:%M:%S')} {e}" for e in self.tracker.outbox.log)
+        for e in self.tracker.outbox.log:
+            self.note(e, logging.WARNING if " refused " in e else logging.INFO)
         self.tracker.outbox.log.clear()
-        del self.events[:-20]
+        self.watch_silence(now)
+        if self.web is not None:
+            self.web.tick(self, now)
         if now >= self.next_health:
             self.next_health = now + HEALTH_S
             self.publish_health(now)
         if self.view != "none" and now >= self.next_view:
             self.next_view = now + self.view_every
             self.draw(now)
+
+    def watch_silence(self, now: float) -> None:
+        """Log a vehicle going silent (after it was heard) and being heard again."""
+        for v in self.mission.vehicles:
+            if v.id not in self.monitor.states:
+                continue
+            silent = self.monitor.silent(v.id, now)
+            if silent and v.id not in self.silent:
+                self.silent.add(v.id)
+                self.note(f"{v.id} SILENT: no state for {now - self.monitor.states[v.id][0]:.1f} s",
+                          logging.WARNING)
+            elif not silent and v.id in self.silent:
+                self.silent.discard(v.id)
+                self.note(f"{v.id} heard again")
 
     def publish_health(self, now: float) -> None:
         """The base station's Health: what it has heard, counted by the inbox."""
@@ -191,7 +228,7 @@ class BaseStation:
     def draw(self, now: float) -> None:
         text = self.frame(now)
         if self.view == "tty":
-            sys.stdout.write(CLEAR + text)
+            sys.stdout.write(tty_frame(text))
         else:
             sys.stdout.write(text + "=" * 40 + "\n")
         sys.stdout.flush()
@@ -218,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
     view = args.view
     if view == "auto":
         view = "tty" if sys.stdout.isatty() else "none"
+    setup_logging(args.log_level, view)
     run_dir = Path(args.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with contextlib.suppress(shutil.SameFileError):
@@ -240,6 +278,14 @@ def run(args: argparse.Namespace) -> int:
         mesh.watch_liveliness(keys.liveliness(), inbox)
         mesh.watch_transports(inbox)
         base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every)
+        try:
+            base.web = WebHook.start(args.web, mission, controls=True)
+        except (OSError, ValueError) as e:
+            print(f"pfleet base: {e}", file=sys.stderr)
+            return 2
+        base.note(f"mission {mission.name} started: {len(mission.vehicles)} vehicles, "
+                  f"{len(mission.dropouts)} scheduled link-loss windows, recording to "
+                  f"{run_dir / 'base.mcap'}")
         log.write("local/base", {"event": "start", "t0": t0, "mission": mission.name,
                                  "dropouts": [list(map(str, (d.start, d.duration)))
                                               for d in mission.dropouts]})
@@ -252,9 +298,20 @@ def run(args: argparse.Namespace) -> int:
             base.tick(time.time())
             inbox.wait(LOOP_S)
         log.write("local/base", {"event": "stop", "time": time.time()})
+        if base.web is not None:
+            base.web.close()
         if view != "none":
             base.draw(time.time())
+        base.note("stopped")
     return 0
+
+
+def setup_logging(level: str | None, view: str) -> None:
+    """Events to stderr (journald under systemd); quieter while a tty view repaints."""
+    quiet = view == "tty" and sys.stderr.isatty()
+    name = (level or ("WARNING" if quiet else "INFO")).upper()
+    logging.basicConfig(stream=sys.stderr, level=getattr(logging, name, logging.INFO),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
 def main(argv: list[str] | None = None) -> int:

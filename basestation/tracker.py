@@ -179,6 +179,11 @@ def receivers(links: tuple[str, ...] | list[str], agents: list[str]) -> list[str
     return [a for a in agents if any(x.split(">")[1] == a for x in links)]
 
 
+def _overlaps(a: list[str] | tuple[str, ...], b: list[str] | tuple[str, ...]) -> bool:
+    """Whether two ``links`` lists share a directed link ("*" shares every one)."""
+    return "*" in a or "*" in b or bool(set(a) & set(b))
+
+
 @dataclass
 class VehicleProgress:
     """Where one vehicle is in its plan."""
@@ -189,6 +194,7 @@ class VehicleProgress:
     started: float | None = None  # when the current command was acked
     position: tuple[float, float] | None = None
     done: bool = False  # all commands sent; the last one holds forever
+    operator: str = ""  # id of an operator's command that suspends the plan ("" = none)
 
 
 class CommandTracker:
@@ -331,6 +337,56 @@ class CommandTracker:
         self._windows.append((now, end if end is not None else float("inf"), spec, source))
         return ids
 
+    def clear(self, links: list[str], now: float, source: str = "operator") -> list[str]:
+        """Remove every link rule on ``links`` now (a ``clear`` LinkCommand, acked).
+
+        Pending applies to the same receivers stop being re-sent, and the windows they
+        cover end now. Returns the command ids sent.
+        """
+        agents = [v.id for v in self.mission.agents]
+        targets = receivers(links, agents)
+        for e in self.outbox.entries.values():
+            if e.key.endswith("/cmd/link") and e.recipient in targets and not e.expired:
+                e.expired = True
+        self._windows = [(a, min(b, now) if _overlaps(links, w["links"]) else b, w, src)
+                         for a, b, w, src in self._windows]
+        base_cid = self._cid("clear", source)
+        spec = {"links": list(links), "model": "dropout"}
+        ids = []
+        for a in targets:
+            cid = f"{base_cid}.{a}"
+            msg = LinkCommand(cid, spec, "clear")
+            self.outbox.put(Entry(a, cid, self.keys.link_command(a), lambda _t, m=msg: m,
+                                  f"clear links {','.join(links)}", expires=now + 30.0))
+            ids.append(cid)
+        return ids
+
+    def operator(self, vid: str, kind: str, params: dict[str, Any]) -> str:
+        """Send an operator's vehicle command; it suspends ``vid``'s plan until :meth:`resume`.
+
+        Raises KeyError for an unknown vehicle, MessageError for a bad command.
+        """
+        p = self.progress[vid]
+        cid = self._cid("op", vid)
+        vc = VehicleCommand(cid, vid, kind, params)
+        if p.command_id:
+            self.outbox.drop(vid, p.command_id)  # the plan's command must not win a re-send
+        if p.operator:
+            self.outbox.drop(vid, p.operator)
+        p.operator = cid
+        self.outbox.put(Entry(vid, cid, self.keys.vehicle_command(vid), lambda _t, m=vc: m,
+                              f"operator {kind}"))
+        return cid
+
+    def resume(self, vid: str) -> str:
+        """End an operator's suspension: the plan's current command again (new id)."""
+        p = self.progress[vid]
+        if p.operator:
+            self.outbox.drop(vid, p.operator)
+        p.operator = ""
+        self._start_command(vid, p.index)
+        return p.command_id
+
     def tick(self, now: float) -> list[tuple[str, Message]]:
         """Advance plans and the dropout schedule; what to publish now."""
         t = self.mission_time(now)
@@ -342,7 +398,7 @@ class CommandTracker:
                 self.inject(left.to_dict(), now, "schedule")
         for v in self.mission.vehicles:
             p = self.progress[v.id]
-            if p.started is None or p.index >= len(p.commands) - 1:
+            if p.operator or p.started is None or p.index >= len(p.commands) - 1:
                 continue
             cmd = p.commands[p.index]
             key = (v.id, p.index)
@@ -372,6 +428,12 @@ class CommandTracker:
         """One short text: the vehicle's command and whether it is acknowledged."""
         p = self.progress[vid]
         label = _label(p.commands[p.index], p.index, len(p.commands))
+        if p.operator:
+            e = self.outbox.entries.get((vid, p.operator))
+            label = e.label if e is not None else "operator"
+            if e is not None and e.ok is False:
+                return f"{label} REFUSED: {e.detail}"[:60]
+            return f"{label} {'ok' if e is None or e.ok else f'sent x{e.sends}'} (plan paused)"
         e = self.outbox.entries.get((vid, p.command_id))
         if e is None or e.ok:
             return f"{label} ok"

@@ -1,7 +1,8 @@
 """The live view: a pure function of what the base station knows -> a text table.
 
 ``render(ViewInput)`` returns the whole screen as a string (no colours, no cursor
-codes; the shell clears the terminal or, with ``--view plain``, just prints it). A
+codes); :func:`tty_frame` wraps it for a terminal that is repainted in place, and with
+``--view plain`` the shell just prints it. A
 vehicle unheard for :data:`basestation.monitor.SILENT_AFTER_S` seconds is marked
 ``!! SILENT`` in its row and counted in the header.
 
@@ -34,6 +35,23 @@ class ViewInput:
     command_status: dict[str, str] = field(default_factory=dict)  # id -> tracker status
     windows: tuple[tuple[float, float, dict[str, Any], str], ...] = ()  # active link loss
     events: tuple[str, ...] = ()  # recent log lines (newest last)
+
+
+#: cursor home; clear to end of line; clear to end of screen; synchronized update on/off
+HOME, EOL, EOS = "\x1b[H", "\x1b[K", "\x1b[J"
+SYNC_ON, SYNC_OFF = "\x1b[?2026h", "\x1b[?2026l"
+
+
+def tty_frame(text: str) -> str:
+    """``text`` as one in-place repaint without flicker.
+
+    Instead of clearing the screen (a blank flash every frame), the cursor goes home
+    and each line overwrites the last frame's, clearing only what is left of it to the
+    right; then the rest of the screen below is cleared. The whole frame is wrapped in
+    the synchronized-update mode (DEC 2026), which terminals without it ignore.
+    """
+    lines = text.rstrip("\n").split("\n")
+    return SYNC_ON + HOME + "".join(f"{x}{EOL}\r\n" for x in lines) + EOS + SYNC_OFF
 
 
 def _num(x: float | None, fmt: str = "{:7.1f}", none: str = "-") -> str:

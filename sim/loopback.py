@@ -42,6 +42,7 @@ from basestation.layout import with_agents
 from basestation.mission import Mission, MissionError, link_spec
 from basestation.mission import load as load_mission
 from basestation.summary import summarize, table
+from basestation.web.hook import add_web_args, parse_web
 from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
 from sim.missions import agent_config as mission_agent_config
@@ -128,11 +129,12 @@ def _pfleet(*args: str) -> list[str]:
 
 
 def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
-         duration: float, sensor: str = "simulated") -> Fleet:
+         duration: float, sensor: str = "simulated", web: str = "off") -> Fleet:
     """Write configs and the mission into ``run_dir``; the processes to start (not started).
 
     ``sensor`` ``krakensdr`` / ``net``: the agents read their bearings through that real
-    driver from one ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them."""
+    driver from one ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them.
+    ``web``: the base station's ``--web``."""
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config").mkdir(exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
@@ -172,7 +174,7 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             seed + 2000)), logs / "doa-sim.log", "doa-sim"))
     base_args = ["base", "--mission", str(mission_file), "--run-dir", str(run_dir),
                  "--listen", fleet.endpoints["base"], "--no-multicast-scouting",
-                 "--view", view]
+                 "--view", view, "--web", web]
     for n in names:
         base_args += ["--connect", fleet.endpoints[n]]
     fleet.procs.append(Proc("base", _pfleet(*base_args), logs / "base.log", "base",
@@ -312,6 +314,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--view", choices=("auto", "tty", "plain", "none"), default="auto",
                    help="base station live view (auto: tty on a terminal, else plain to "
                         "RUN_DIR/logs/base.log)")
+    add_web_args(p)
     return p.parse_args(argv)
 
 
@@ -350,13 +353,23 @@ def run(args: argparse.Namespace) -> int:
     view = args.view
     if view == "auto":
         view = "tty" if sys.stdout.isatty() else "plain"
-    fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor)
+    try:
+        web = parse_web(args.web)
+    except ValueError as e:
+        print(f"pfleet loopback: {e}", file=sys.stderr)
+        return 2
+    if web is not None and web[1] == 0:
+        web = (web[0], free_port())
+    web_arg = "off" if web is None else f"{web[0]}:{web[1]}"
+    fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor, web_arg)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     outcome, dead = "interrupted", []
     sensor = "" if args.sensor == "simulated" else f", sensor {args.sensor}"
     print(f"pfleet loopback: {m.name}, {k} agents, {args.duration:g} s{sensor}, run dir "
           f"{run_dir}", flush=True)
+    if web is not None:
+        print(f"pfleet loopback: live web view at http://{web[0]}:{web[1]}/", flush=True)
     try:
         outcome, dead = supervise(fleet, args.duration, stop)
     finally:

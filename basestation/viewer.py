@@ -1,0 +1,152 @@
+"""`pfleet view`: the live web page, read-only, from any host on the mesh.
+
+Its own Zenoh session (like ``pfleet dropout``): it subscribes to the whole fleet,
+folds what it hears into a :class:`basestation.monitor.Monitor` and the web
+:class:`basestation.web.picture.Picture`, and serves the same page as the base
+station with the controls off (the server refuses every control request). It sends
+nothing, records nothing and declares no liveliness token, so any number of viewers
+can watch without a second base station. The map's grid and search area come from
+``--mission`` (or ``RUN_DIR/mission.toml`` with ``--run-dir``); without a mission file
+the page shows what it hears, without the grid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from basestation.cli_common import add_zenoh_args, stop_event, zenoh_spec
+from basestation.dropout import _fleet_endpoints
+from basestation.mission import MissionError, load
+from basestation.monitor import Monitor
+from basestation.web.hook import WebHook, add_web_args
+from basestation.web.picture import Frame
+from protocol import CommandAck, Keys, LinkCommand
+
+#: default address: next to a base station's 8765 on the same host
+DEFAULT_VIEW_WEB = "127.0.0.1:8766"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="pfleet view",
+        description="Serve the live web view read-only from this host: joins the fleet's "
+                    "Zenoh mesh, listens, never commands. Open the printed address.")
+    p.add_argument("--mission", default=None, metavar="FILE.toml",
+                   help="mission file (map grid, search area, vehicle list)")
+    p.add_argument("--run-dir", default=None, metavar="DIR",
+                   help="a loopback run: DIR/mission.toml and the endpoints of DIR/fleet.json")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: until Ctrl-C / SIGTERM)")
+    add_web_args(p, DEFAULT_VIEW_WEB)
+    add_zenoh_args(p)
+    return p.parse_args(argv)
+
+
+class Viewer:
+    """The loop state of ``pfleet view`` (pure apart from the clock passed in)."""
+
+    def __init__(self, mission: Any | None, keys: Keys, web: WebHook) -> None:
+        self.mission, self.keys, self.web = mission, keys, web
+        self.monitor = Monitor(target=mission.target.id if mission else None)
+        self.windows: dict[str, tuple[float, float, dict[str, Any], str]] = {}
+        self.events: list[str] = []
+
+    def handle(self, item: Any, now: float) -> None:
+        """One inbox item (liveliness events and rejected payloads are ignored)."""
+        msg = getattr(item, "message", None)
+        if msg is None:
+            return
+        self.monitor.on_message(item.key, msg, now)
+        self.web.on_message(item.key, msg, now)
+        if isinstance(msg, LinkCommand) and msg.action == "apply":
+            group = msg.command_id.rsplit(".", 1)[0]
+            if group not in self.windows:
+                dur = msg.spec.get("duration")
+                self.windows[group] = (now, now + dur if dur else float("inf"), msg.spec,
+                                       group.split(".")[0])
+                self.note(f"link command {group}: {msg.spec['model']} on "
+                          f"{','.join(msg.spec['links'])}")
+        elif isinstance(msg, LinkCommand):
+            self.windows = {k: (a, min(b, now), s, src)
+                            for k, (a, b, s, src) in self.windows.items()}
+        elif isinstance(msg, CommandAck):
+            self.note(f"{msg.sender} {'acked' if msg.ok else 'REFUSED'} {msg.command_id}"
+                      + (f": {msg.detail}" if not msg.ok else ""))
+
+    def note(self, text: str) -> None:
+        self.events.append(f"{time.strftime('%H:%M:%S')} {text}")
+        del self.events[:-50]
+
+    def frame(self, now: float) -> Frame:
+        m = self.mission
+        active = tuple(w for w in self.windows.values() if w[0] <= now < w[1])
+        return Frame(m.name if m else "(heard)", None,
+                     tuple((v.id, v.role) for v in m.vehicles) if m else (),
+                     self.web.area, self.web.grid, windows=active,
+                     events=tuple(self.events), controls=False)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until stopped; returns the exit code."""
+    from protocol.inbox import Inbox
+    from protocol.mesh import Mesh
+
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    mission = None
+    path = args.mission or (str(Path(args.run_dir) / "mission.toml") if args.run_dir else None)
+    if path is not None:
+        try:
+            mission = load(path)
+        except MissionError as e:
+            print(f"pfleet view: {e}", file=sys.stderr)
+            return 2
+    endpoints, fleet_prefix = _fleet_endpoints(args.run_dir)
+    if endpoints and not args.connect:
+        args.connect = endpoints
+        args.no_listen = not args.listen
+    keys = Keys(args.prefix or fleet_prefix or (mission.prefix if mission else "pfleet"))
+    stop = stop_event()
+    try:
+        web = WebHook.start(args.web, mission, controls=False, name="pfleet view")
+    except (OSError, ValueError) as e:
+        print(f"pfleet view: {e}", file=sys.stderr)
+        return 2
+    if web is None:
+        print("pfleet view: --web off leaves nothing to show", file=sys.stderr)
+        return 2
+    try:
+        try:
+            mesh_cm = Mesh(zenoh_spec(args), keys)
+        except Exception as e:  # zenoh raises its own error types
+            print(f"pfleet view: cannot open the Zenoh session: {e}", file=sys.stderr)
+            return 2
+        with mesh_cm as mesh:
+            inbox = Inbox()
+            mesh.subscribe(keys.everything(), inbox)
+            viewer = Viewer(mission, keys, web)
+            deadline = None if args.duration is None else time.time() + args.duration
+            while not stop.is_set() and (deadline is None or time.time() < deadline):
+                for item in inbox.drain(2000):
+                    viewer.handle(item, time.time())
+                now = time.time()
+                if web.due(now):
+                    web.publish(viewer.monitor, now, viewer.frame(now))
+                inbox.wait(0.05)
+    finally:
+        web.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``pfleet view``."""
+    return run(parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

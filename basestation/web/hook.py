@@ -1,0 +1,163 @@
+"""The few calls a loop makes to show itself on the web (``pfleet base``, ``pfleet view``).
+
+``WebHook.on_message`` folds what the loop heard into the :class:`Picture`;
+``WebHook.tick`` (every loop turn) answers queued control requests and, every
+:data:`PUBLISH_S`, hands a fresh snapshot to the server thread. For the base station
+(:meth:`WebHook.tick` with ``base``) a control request is applied through the base
+station's own :class:`basestation.tracker.CommandTracker` -- the same reliable,
+acknowledged path as its scheduled dropouts and plan commands -- inside the base
+station's loop, never in the server thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import secrets
+from typing import Any
+
+from basestation.monitor import Monitor
+from basestation.web import control
+from basestation.web.picture import Frame, Picture, latlon_grid, snapshot
+
+log = logging.getLogger("pfleet.web")
+
+#: seconds between snapshots (4 Hz; the issue asks for >= 2 Hz)
+PUBLISH_S = 0.25
+DEFAULT_WEB = "127.0.0.1:8765"
+#: commands listed on the page (newest first)
+COMMANDS_SHOWN = 24
+
+
+def add_web_args(p: argparse.ArgumentParser, default: str = DEFAULT_WEB) -> None:
+    """``--web HOST:PORT|off``."""
+    p.add_argument("--web", default=default, metavar="HOST:PORT|off",
+                   help=f"serve the live web view here (default {default}; 'off': none; "
+                        "port 0: any free port)")
+
+
+def parse_web(text: str) -> tuple[str, int] | None:
+    """``HOST:PORT`` -> (host, port); ``off`` -> None; ValueError otherwise."""
+    if text.strip().lower() in ("off", "none", "no", ""):
+        return None
+    host, sep, port = text.strip().rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"--web: expected HOST:PORT or off, got {text!r}")
+    return host.strip("[]") or "127.0.0.1", int(port)
+
+
+def area_box(area: Any, margin: float = 0.25) -> tuple[float, float, float, float]:
+    """The search area grown by ``margin`` of its size on each side (the map's extent)."""
+    dx, dy = (area.xmax - area.xmin) * margin, (area.ymax - area.ymin) * margin
+    return (area.xmin - dx, area.ymin - dy, area.xmax + dx, area.ymax + dy)
+
+
+class WebHook:
+    """A started :class:`basestation.web.server.WebServer` and what it shows."""
+
+    def __init__(self, server: Any, mission: Any | None = None) -> None:
+        self.server = server
+        self.picture = Picture()
+        self.seq = 0
+        self.next_publish = 0.0
+        self.area = self.grid = None
+        if mission is not None:
+            a = mission.area
+            self.area = {"xmin": a.xmin, "ymin": a.ymin, "xmax": a.xmax, "ymax": a.ymax}
+            self.grid = latlon_grid(mission.frame, area_box(a))
+
+    @classmethod
+    def start(cls, where: str, mission: Any | None, *, controls: bool,
+              name: str = "pfleet base") -> WebHook | None:
+        """Parse ``--web``, start the server, print where it is; None for ``off``."""
+        from basestation.web.server import WebServer
+
+        hp = parse_web(where)
+        if hp is None:
+            return None
+        token = secrets.token_urlsafe(16) if controls else ""
+        server = WebServer(hp[0], hp[1], controls=controls, token=token)
+        url = server.start()
+        msg = f"{name}: web view at {url}"
+        if controls:
+            msg += (f" (controls from this host; from another host open {url}?token={token})"
+                    if hp[0] not in ("127.0.0.1", "localhost", "::1") else
+                    " (controls from this host)")
+        else:
+            msg += " (read-only)"
+        log.warning("%s", msg)  # WARNING: shown even at the quiet log level of a tty view
+        return cls(server, mission)
+
+    def on_message(self, key: str, msg: Any, now: float) -> None:
+        """A valid message heard by the loop."""
+        self.picture.on_message(key, msg, now)
+
+    def due(self, now: float) -> bool:
+        """Whether a snapshot is due (and schedule the next)."""
+        if now < self.next_publish:
+            return False
+        self.next_publish = now + PUBLISH_S
+        return True
+
+    def publish(self, monitor: Monitor, now: float, frame: Frame) -> None:
+        """Hand the server a snapshot."""
+        self.seq += 1
+        self.server.publish(snapshot(monitor, self.picture, now, frame, self.seq))
+
+    # ------------------------------------------------------------ base station
+    def tick(self, base: Any, now: float) -> None:
+        """Base-station loop turn: apply queued controls, publish when due."""
+        for req, remote, fut in self.server.pending():
+            fut.set_result(self.apply(base, req, remote, now))
+        if self.due(now):
+            self.publish(base.monitor, now, self.frame(base, now))
+
+    def frame(self, base: Any, now: float) -> Frame:
+        """What the base station knows beyond what it heard."""
+        m, tr = base.mission, base.tracker
+        windows = tr.active_windows(now) + [w for w in base.external.values()
+                                            if w[0] <= now < w[1]]
+        return Frame(m.name, tr.mission_time(now), tuple((v.id, v.role) for v in m.vehicles),
+                     self.area, self.grid, {v.id: tr.status(v.id) for v in m.vehicles},
+                     tuple(windows), commands(tr.outbox), tuple(base.events), controls=True)
+
+    def apply(self, base: Any, req: Any, remote: str, now: float) -> dict[str, Any]:
+        """One control request -> the tracker; the reply the page gets."""
+        m, tr = base.mission, base.tracker
+        try:
+            c = control.parse(req, tuple(v.id for v in m.agents),
+                              tuple(v.id for v in m.vehicles))
+            if c.action == "dropout":
+                ids = tr.inject(c.spec, now, "web")
+                what = f"{c.spec['model']} on {','.join(c.spec['links'])} " \
+                       f"for {c.spec['duration']:g} s"
+            elif c.action == "clear":
+                ids = tr.clear(c.spec["links"], now, "web")
+                what = f"clear links {','.join(c.spec['links'])}"
+            elif c.action == "vehicle":
+                ids = [tr.operator(c.vehicle, c.kind, c.params)]
+                what = f"{c.vehicle} {c.kind} {c.params or ''}".rstrip()
+            else:
+                ids = [tr.resume(c.vehicle)]
+                what = f"{c.vehicle} resume plan"
+        except control.ControlError as e:
+            log.warning("web control from %s refused: %s", remote, e)
+            return {"ok": False, "error": str(e)}
+        base.note(f"web control from {remote}: {what}")
+        return {"ok": True, "ids": ids, "what": what}
+
+    def close(self) -> None:
+        """Stop the server."""
+        self.server.close()
+
+
+def commands(outbox: Any) -> tuple[dict[str, Any], ...]:
+    """The newest commands of an :class:`basestation.tracker.Outbox`, for the page."""
+    rows = sorted(outbox.entries.values(), key=lambda e: e.last_sent or 0.0, reverse=True)
+    out = []
+    for e in rows[:COMMANDS_SHOWN]:
+        state = ("acked" if e.ok else f"refused: {e.detail}" if e.ok is False
+                 else "expired" if e.expired else "pending")
+        out.append({"id": e.command_id, "to": e.recipient, "label": e.label,
+                    "sends": e.sends, "state": state})
+    return tuple(out)

@@ -1,0 +1,160 @@
+"""The live web view in a real headless browser, on one short real loopback fleet.
+
+Debian's ``chromium`` driven by Playwright (``.ci/run`` installs chromium where it can;
+``PFLEET_CHROMIUM`` names another binary). One ``pfleet loopback --web`` run (mission 1,
+2 agents, no scheduled dropout) is shared: ``pfleet view`` shows it read-only, then the
+base station's page loads, shows the vehicles, updates at >= 2 Hz, and a click on
+"Dropout all links for 4 s" gives acknowledged link commands and a link-loss window in
+the run's summary.json.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from sim.loopback import free_port
+
+CHROMIUM = (os.environ.get("PFLEET_CHROMIUM") or shutil.which("chromium")
+            or shutil.which("chromium-browser"))
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (Debian: "
+                       "apt-get install chromium; .ci/run does it as root)"),
+]
+sync_api = pytest.importorskip("playwright.sync_api",
+                               reason="playwright not installed (pip install -e '.[dev]')")
+
+ROOT = Path(__file__).resolve().parents[1]
+DURATION_S = 16.0  # startup ~2 s, then the click at ~5 s, its 4 s window, acks, margin
+DROPOUT_S = 4
+
+
+def _get(url: str) -> int:
+    try:
+        with urllib.request.urlopen(url, timeout=2) as r:
+            return r.status
+    except OSError:
+        return 0
+
+
+def _wait(pred, timeout: float, what: str) -> None:
+    end = time.time() + timeout
+    while time.time() < end:
+        if pred():
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("web") / "run"
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", "1", "--agents", "2",
+         "--duration", str(DURATION_S), "--run-dir", str(run_dir), "--web",
+         f"127.0.0.1:{port}", "--view", "plain", "--dropout-schedule", "none",
+         "--particles", "300"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True)
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        _wait(lambda: _get(url) == 200 or proc.poll() is not None, 30, "the web view")
+        assert proc.poll() is None, proc.communicate()[0]
+        yield proc, run_dir, url
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        yield b
+        b.close()
+
+
+def _rows(page, table: str) -> list[dict[str, str]]:
+    return page.eval_on_selector_all(
+        f"#{table} tbody tr", "rs => rs.map(r => ({...r.dataset, text: r.innerText}))")
+
+
+def test_pfleet_view_is_read_only(fleet, browser):
+    _, run_dir, _ = fleet
+    port = free_port()
+    view = subprocess.Popen([sys.executable, "-m", "pfleet_cli", "view", "--run-dir",
+                             str(run_dir), "--web", f"127.0.0.1:{port}", "--no-multicast-scouting"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        _wait(lambda: _get(url) == 200 or view.poll() is not None, 20, "pfleet view")
+        assert view.poll() is None, view.communicate()[0]
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_selector("#vehicles tr[data-vehicle=t] >> text=AUTO", timeout=15_000)
+        assert {r["vehicle"] for r in _rows(page, "vehicles")} == {"a1", "a2", "t"}
+        assert page.is_visible("#readonly") and not page.is_visible("#btn-dropout")
+        status = page.evaluate("""async () => (await fetch('/api/control', {method: 'POST',
+            headers: {'Content-Type': 'application/json'},
+            body: JSON.stringify({action: 'dropout', links: ['*'], seconds: 5})})).status""")
+        assert status == 403
+        page.close()
+    finally:
+        view.send_signal(signal.SIGTERM)
+        out = view.communicate(timeout=10)[0]
+    assert view.returncode == 0, out
+
+
+def test_base_station_page_shows_updates_and_drops_links(fleet, browser):
+    proc, run_dir, url = fleet
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    # the vehicles, heard (mode from the autopilot), and their estimates
+    page.wait_for_selector("#vehicles tr[data-vehicle=a2] >> text=AUTO", timeout=15_000)
+    assert {r["vehicle"] for r in _rows(page, "vehicles")} == {"a1", "a2", "t"}
+    page.wait_for_selector("#estimates tr[data-agent=a1]", timeout=15_000)
+    # updates: the snapshot counter moves, at >= 2 Hz (the page measures its arrivals)
+    seq0 = int(page.inner_text("#seq"))
+    time.sleep(2.0)
+    seq1 = int(page.inner_text("#seq"))
+    assert seq1 - seq0 >= 4, (seq0, seq1)  # >= 2 Hz over 2 s (the server sends 4 Hz)
+    assert float(page.inner_text("#rate")) >= 2.0
+    # dropout: the control's accessible name says what it does
+    page.fill("#ctl-secs", str(DROPOUT_S))
+    t_click = time.time()
+    page.get_by_role("button", name=f"Dropout all links for {DROPOUT_S} s").click()
+    page.wait_for_function(
+        """() => [...document.querySelectorAll('#commands tbody tr')].filter(r =>
+             r.innerText.includes('link dropout *') && r.dataset.state === 'acked').length == 2""",
+        timeout=8_000)
+    assert "LINK LOSS" in page.inner_text("#linkstate")
+    assert "sent: dropout on * for 4 s" in page.inner_text("#ctl-reply")
+    assert page.locator("#links td.lossy").count() == 2  # a1>a2 and a2>a1 carry the rule
+    assert not errors, errors
+    page.close()
+    out, _ = proc.communicate(timeout=DURATION_S + 30)
+    assert proc.returncode == 0, out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    (window,) = summary["link_windows"]
+    t0 = summary["t0"]
+    # the window starts at the click (delivery slack 1 s) and lasts the 4 s asked for
+    assert abs(t0 + window[0] - t_click) < 1.5, (t0 + window[0], t_click)
+    assert window[1] - window[0] == pytest.approx(DROPOUT_S, abs=0.1)
+    acks = (run_dir / "logs" / "base.log").read_text()
+    assert "a1 acked link dropout *" in acks and "a2 acked link dropout *" in acks

@@ -279,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
         mesh.watch_transports(inbox)
         base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every)
         try:
-            base.web = WebHook.start(args.web, mission, controls=True)
+            base.web = WebHook.start(args.web, mission, controls=True, default=args.web_default)
         except (OSError, ValueError) as e:
             print(f"pfleet base: {e}", file=sys.stderr)
             return 2

@@ -113,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
     keys = Keys(args.prefix or fleet_prefix or (mission.prefix if mission else "pfleet"))
     stop = stop_event()
     try:
-        web = WebHook.start(args.web, mission, controls=False, name="pfleet view")
+        web = WebHook.start(args.web, mission, controls=False, name="pfleet view",
+                            default=args.web_default)
     except (OSError, ValueError) as e:
         print(f"pfleet view: {e}", file=sys.stderr)
         return 2

@@ -81,6 +81,16 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
+def _port_free(host: str, port: int) -> bool:
+    """Whether ``host:port`` (TCP) can be bound right now."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
 def parse_schedule(text: str, agents: list[str]) -> tuple[LinkSpec, ...]:
     """``--dropout-schedule``: ``none`` or ``START:DURATION[:LINKS[:MODEL[:K=V,...]]]``
     entries separated by ``;`` (links comma separated, e.g. ``20:10:a1>a2,a2>a1``)."""
@@ -354,12 +364,12 @@ def run(args: argparse.Namespace) -> int:
     if view == "auto":
         view = "tty" if sys.stdout.isatty() else "plain"
     try:
-        web = parse_web(args.web)
+        web = parse_web(args.web if args.web is not None else args.web_default)
     except ValueError as e:
         print(f"pfleet loopback: {e}", file=sys.stderr)
         return 2
-    if web is not None and web[1] == 0:
-        web = (web[0], free_port())
+    if web is not None and (web[1] == 0 or (args.web is None and not _port_free(*web))):
+        web = (web[0], free_port())  # port 0, or the default one is taken
     web_arg = "off" if web is None else f"{web[0]}:{web[1]}"
     fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor, web_arg)
     stop = threading.Event()

@@ -30,10 +30,11 @@ COMMANDS_SHOWN = 24
 
 
 def add_web_args(p: argparse.ArgumentParser, default: str = DEFAULT_WEB) -> None:
-    """``--web HOST:PORT|off``."""
-    p.add_argument("--web", default=default, metavar="HOST:PORT|off",
-                   help=f"serve the live web view here (default {default}; 'off': none; "
-                        "port 0: any free port)")
+    """``--web HOST:PORT|off`` (None when not given: the default, with a fallback)."""
+    p.add_argument("--web", default=None, metavar="HOST:PORT|off",
+                   help=f"serve the live web view here (default {default}, or any free port "
+                        "if that one is taken; 'off': none; port 0: any free port)")
+    p.set_defaults(web_default=default)
 
 
 def parse_web(text: str) -> tuple[str, int] | None:
@@ -46,10 +47,13 @@ def parse_web(text: str) -> tuple[str, int] | None:
     return host.strip("[]") or "127.0.0.1", int(port)
 
 
-def area_box(area: Any, margin: float = 0.25) -> tuple[float, float, float, float]:
-    """The search area grown by ``margin`` of its size on each side (the map's extent)."""
-    dx, dy = (area.xmax - area.xmin) * margin, (area.ymax - area.ymin) * margin
-    return (area.xmin - dx, area.ymin - dy, area.xmax + dx, area.ymax + dy)
+def area_box(area: Any, margin: float = 0.25,
+             points: tuple[tuple[float, float], ...] = ()) -> tuple[float, float, float, float]:
+    """The search area and ``points`` (vehicle starts), grown by ``margin`` of the size."""
+    xs = [area.xmin, area.xmax, *(p[0] for p in points)]
+    ys = [area.ymin, area.ymax, *(p[1] for p in points)]
+    dx, dy = (max(xs) - min(xs)) * margin, (max(ys) - min(ys)) * margin
+    return (min(xs) - dx, min(ys) - dy, max(xs) + dx, max(ys) + dy)
 
 
 class WebHook:
@@ -64,20 +68,33 @@ class WebHook:
         if mission is not None:
             a = mission.area
             self.area = {"xmin": a.xmin, "ymin": a.ymin, "xmax": a.xmax, "ymax": a.ymax}
-            self.grid = latlon_grid(mission.frame, area_box(a))
+            starts = tuple(tuple(v.start) for v in mission.vehicles)
+            self.grid = latlon_grid(mission.frame, area_box(a, points=starts))
 
     @classmethod
-    def start(cls, where: str, mission: Any | None, *, controls: bool,
-              name: str = "pfleet base") -> WebHook | None:
-        """Parse ``--web``, start the server, print where it is; None for ``off``."""
+    def start(cls, where: str | None, mission: Any | None, *, controls: bool,
+              name: str = "pfleet base", default: str = DEFAULT_WEB) -> WebHook | None:
+        """Parse ``--web``, start the server, print where it is; None for ``off``.
+
+        ``where`` None means ``default``, and a free port if that one is taken (a second
+        base station or viewer on the host); an address given explicitly must bind
+        (OSError otherwise).
+        """
         from basestation.web.server import WebServer
 
-        hp = parse_web(where)
+        hp = parse_web(where if where is not None else default)
         if hp is None:
             return None
         token = secrets.token_urlsafe(16) if controls else ""
         server = WebServer(hp[0], hp[1], controls=controls, token=token)
-        url = server.start()
+        try:
+            url = server.start()
+        except OSError as e:
+            if where is not None:
+                raise
+            log.warning("%s: %s; serving on a free port instead", name, e)
+            server = WebServer(hp[0], 0, controls=controls, token=token)
+            url = server.start()
         msg = f"{name}: web view at {url}"
         if controls:
             msg += (f" (controls from this host; from another host open {url}?token={token})"

@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "base": ("basestation.main", "run the base station: mission control, live view, recording"),
     "dropout": ("basestation.dropout", "inject link loss into a running fleet"),
     "view": ("basestation.viewer", "the live web view, read-only, from any host on the mesh"),
+    "log": ("basestation.logtool", "run logs: info, cat (JSON lines), export (Foxglove, CSV)"),
     "loopback": ("sim.loopback", "run a whole fleet on this machine (127.0.0.1)"),
     "doa-sim": ("sim.doa_sim", "simulated DoA receivers in the KrakenSDR / net formats"),
     "generate": ("sim.generate", "synthesise a recorded run of a mission, no network"),

@@ -214,7 +214,7 @@ def _state_msg(tr: Track, i: int):
 
 def write_run(run_dir: str | Path, sim: SimRun, mission_file: str | Path,
               with_filters: bool = True, seed: int | None = None,
-              particles: int | None = None) -> Path:
+              particles: int | None = None, start: float = 0.0) -> Path:
     """Record ``sim`` into ``run_dir`` as live processes would (``agent/feed.py`` topics).
 
     Per agent ``<id>.mcap``: inputs ``local/<id>/own_state`` (every step),
@@ -224,7 +224,14 @@ def write_run(run_dir: str | Path, sim: SimRun, mission_file: str | Path,
     agents together) and their ``P/<id>/filter/<f>/estimate`` and gossip
     (``particles`` / ``tiles``, sent and received) are recorded too. The target's
     ``<t>.mcap`` holds its published states. Plus ``mission.toml`` (a copy).
+
+    ``start``: Unix time of simulation time 0. Every record's log time and every
+    message's ``time`` is ``start + t``, so a viewer shows the run at a real date
+    (``pfleet generate`` passes the time it runs; 0, the default here, keeps the bare
+    simulation clock). Readers that replay a run subtract its first time.
     """
+    import dataclasses
+
     from protocol.keys import Keys
     from protocol.log import LogWriter
     from protocol.messages import Bearing, Estimate, ParticleSubset, TileMessage
@@ -235,10 +242,30 @@ def write_run(run_dir: str | Path, sim: SimRun, mission_file: str | Path,
     shutil.copyfile(mission_file, out / "mission.toml")
     keys = Keys(sim.mission.prefix)
     meta = {"generator": "pfleet generate", "mission": sim.mission.name,
-            "duration_s": str(sim.duration), "seed": str(sim.seed), "clock": "simulation"}
-    writers = {v: LogWriter(out / f"{v}.mcap", metadata={**meta, "vehicle": v},
-                            flush_interval=30.0)
-               for v in (*sim.agents, sim.target)}
+            "duration_s": str(sim.duration), "seed": str(sim.seed), "clock": "simulation",
+            "start": repr(float(start))}
+    logs = {v: LogWriter(out / f"{v}.mcap", metadata={**meta, "vehicle": v},
+                         flush_interval=30.0)
+            for v in (*sim.agents, sim.target)}
+
+    class _Shifted:
+        """A vehicle's writer that puts its records ``start`` s later (log and message time)."""
+
+        def __init__(self, w: LogWriter) -> None:
+            self.w = w
+
+        def write(self, topic: str, payload, log_time_ns: int) -> None:
+            if start and hasattr(payload, "time"):
+                payload = dataclasses.replace(payload, time=payload.time + start)
+            if start and isinstance(payload, dict) and "t_ns" in payload:
+                payload = {**payload, "t_ns": payload["t_ns"] + shift_ns}
+            self.w.write(topic, payload, log_time_ns + shift_ns)
+
+        def close(self) -> None:
+            self.w.close()
+
+    shift_ns = _ns(start)
+    writers = {v: _Shifted(w) for v, w in logs.items()}
     try:
         for v, tr in sim.tracks.items():  # published states, and received by the agents
             for i in sim.published(v):
@@ -319,7 +346,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record only what the cores consume (no estimates/gossip): faster")
     p.add_argument("--particles", type=int, help="particle count of the recorded filters")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
+    p.add_argument("--start", default="now", metavar="UNIX_S|now",
+                   help="Unix time of the run's t = 0 (default now, whole seconds; 0: the "
+                        "bare simulation clock, which viewers show as 1970)")
     return p
+
+
+def _start(text: str) -> float:
+    """``--start``: ``now`` or Unix seconds (>= 0)."""
+    import time
+
+    if text == "now":
+        return float(int(time.time()))
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (v >= 0 and math.isfinite(v)):
+        raise ValueError(f"--start: expected 'now' or Unix seconds >= 0, got {text!r}")
+    return v
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -329,10 +374,15 @@ def main(argv: list[str] | None = None) -> int:
 
     path = missions.path(args.mission) if args.mission else Path(args.mission_file)
     try:
+        start = _start(args.start)
+    except ValueError as e:
+        print(f"pfleet generate: {e}", file=sys.stderr)
+        return 2
+    try:
         mission = load_mission_file(path)
         sim = simulate(mission, args.duration, args.agents, args.seed)
         write_run(args.out, sim, path, with_filters=not args.inputs_only,
-                  particles=args.particles)
+                  particles=args.particles, start=start)
     except (OSError, ValueError) as e:
         print(f"pfleet generate: {e}", file=sys.stderr)
         return 1

@@ -91,3 +91,17 @@ def test_export_csv(run, tmp_path):
     assert len(rows) == counts["estimates"]
     assert {r["filter"] for r in rows} == {"pf", "pf-spread", "bayes"}
     assert float(rows[0]["log_time"]) >= START
+
+
+def test_run_figure(run):
+    """The loopback figure from a run's logs (here a generated one) and its summary."""
+    from basestation.mission import load
+    from basestation.summary import summarize
+    from sim.run_figure import run_figure
+
+    m = load(run / "mission.toml")
+    s = summarize(run, ["a1", "a2"], "t", [f.name for f in m.agent.filters], m.prefix)
+    s["link_windows"] = [[2.0, 4.0]]  # shaded
+    png = run_figure(run, s, m)
+    data = png.read_bytes()
+    assert png == run / "run.png" and data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000

@@ -156,5 +156,10 @@ def test_base_station_page_shows_updates_and_drops_links(fleet, browser):
     # the window starts at the click (delivery slack 1 s) and lasts the 4 s asked for
     assert abs(t0 + window[0] - t_click) < 1.5, (t0 + window[0], t_click)
     assert window[1] - window[0] == pytest.approx(DROPOUT_S, abs=0.1)
-    acks = (run_dir / "logs" / "base.log").read_text()
-    assert "a1 acked link dropout *" in acks and "a2 acked link dropout *" in acks
+    # the base station logged the acks (logging to stderr: what journald keeps)
+    log = (run_dir / "logs" / "base.log").read_text()
+    assert "pfleet.base INFO a1 acked link dropout *" in log
+    assert "pfleet.base INFO a2 acked link dropout *" in log
+    assert "pfleet.base INFO web control from 127.0.0.1: dropout on * for 4 s" in log
+    # and loopback drew the run
+    assert f"figure: {run_dir / 'run.png'}" in out and (run_dir / "run.png").stat().st_size

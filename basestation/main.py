@@ -44,6 +44,7 @@ logger = logging.getLogger("pfleet.base")
 LOOP_S = 0.05
 VIEW_S = 1.0
 HEALTH_S = 1.0
+NEVER_HEARD_S = 10.0  # a vehicle unheard this long after the start is logged as silent
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -191,9 +192,13 @@ class BaseStation:
             self.draw(now)
 
     def watch_silence(self, now: float) -> None:
-        """Log a vehicle going silent (after it was heard) and being heard again."""
+        """Log a vehicle going silent, being heard again, or never heard after 10 s."""
         for v in self.mission.vehicles:
             if v.id not in self.monitor.states:
+                if self.tracker.mission_time(now) >= NEVER_HEARD_S and v.id not in self.silent:
+                    self.silent.add(v.id)
+                    self.note(f"{v.id} SILENT: not heard since the start "
+                              f"({NEVER_HEARD_S:g} s)", logging.WARNING)
                 continue
             silent = self.monitor.silent(v.id, now)
             if silent and v.id not in self.silent:
@@ -226,7 +231,7 @@ class BaseStation:
             tuple(self.events)))
 
     def draw(self, now: float) -> None:
-        text = self.frame(now)
+        text = self.frame(now) + (f"web view: {self.web.url}\n" if self.web else "")
         if self.view == "tty":
             sys.stdout.write(tty_frame(text))
         else:

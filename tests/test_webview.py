@@ -224,3 +224,30 @@ def test_tracker_clear_and_operator():
     assert tr.status("a1").startswith("operator stop ok")
     new = tr.resume("a1")
     assert new != cid and "paused" not in tr.status("a1")
+
+
+def test_base_station_logs_silences(caplog):
+    """Events go to `logging` (stderr / journald): silent, heard again, never heard."""
+    import logging
+
+    from basestation.main import BaseStation
+    from protocol import Keys
+
+    m = load(MISSION)
+    base = BaseStation(m, None, None, Keys(), None, 0.0, "none", 1.0)
+    caplog.set_level(logging.INFO, logger="pfleet.base")
+    base.monitor.on_message("k", _state("a1", "agent", 1.0, 0.0, 0.0), 1.0)
+    base.watch_silence(2.0)
+    assert not caplog.records
+    base.watch_silence(5.0)  # a1 unheard for 4 s > 3 s
+    (rec,) = caplog.records
+    assert rec.levelname == "WARNING" and rec.getMessage().startswith("a1 SILENT")
+    base.monitor.on_message("k", _state("a1", "agent", 5.5, 0.0, 0.0), 5.5)
+    base.watch_silence(5.6)
+    assert caplog.records[-1].getMessage() == "a1 heard again"
+    base.watch_silence(10.5)  # a2 and t never heard
+    never = [r.getMessage() for r in caplog.records if "not heard since" in r.getMessage()]
+    assert sorted(x.split()[0] for x in never) == ["a2", "t"]
+    base.watch_silence(11.0)
+    assert len([r for r in caplog.records if "not heard since" in r.getMessage()]) == 2
+    assert base.events[-1].endswith("(10 s)")  # the views show the same lines

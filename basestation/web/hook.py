@@ -59,8 +59,8 @@ def area_box(area: Any, margin: float = 0.25,
 class WebHook:
     """A started :class:`basestation.web.server.WebServer` and what it shows."""
 
-    def __init__(self, server: Any, mission: Any | None = None) -> None:
-        self.server = server
+    def __init__(self, server: Any, mission: Any | None = None, url: str = "") -> None:
+        self.server, self.url = server, url
         self.picture = Picture()
         self.seq = 0
         self.next_publish = 0.0
@@ -103,7 +103,7 @@ class WebHook:
         else:
             msg += " (read-only)"
         log.warning("%s", msg)  # WARNING: shown even at the quiet log level of a tty view
-        return cls(server, mission)
+        return cls(server, mission, url)
 
     def on_message(self, key: str, msg: Any, now: float) -> None:
         """A valid message heard by the loop."""

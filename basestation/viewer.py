@@ -5,9 +5,11 @@ folds what it hears into a :class:`basestation.monitor.Monitor` and the web
 :class:`basestation.web.picture.Picture`, and serves the same page as the base
 station with the controls off (the server refuses every control request). It sends
 nothing, records nothing and declares no liveliness token, so any number of viewers
-can watch without a second base station. The map's grid and search area come from
-``--mission`` (or ``RUN_DIR/mission.toml`` with ``--run-dir``); without a mission file
-the page shows what it hears, without the grid.
+can watch without a second base station. With ``--foxglove HOST:PORT`` it also serves
+what it hears live to Foxglove (its WebSocket protocol, the schemas of
+``pfleet log export --foxglove``: :mod:`basestation.foxglove_export`). The map's grid
+and search area come from ``--mission`` (or ``RUN_DIR/mission.toml`` with
+``--run-dir``); without a mission file the page shows what it hears, without the grid.
 """
 
 from __future__ import annotations
@@ -43,6 +45,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds (default: until Ctrl-C / SIGTERM)")
     add_web_args(p, DEFAULT_VIEW_WEB)
+    p.add_argument("--foxglove", default=None, metavar="HOST:PORT",
+                   help="also serve the fleet live to Foxglove (open connection "
+                        "ws://HOST:PORT in Foxglove), e.g. 127.0.0.1:8767")
     add_zenoh_args(p)
     return p.parse_args(argv)
 
@@ -50,8 +55,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 class Viewer:
     """The loop state of ``pfleet view`` (pure apart from the clock passed in)."""
 
-    def __init__(self, mission: Any | None, keys: Keys, web: WebHook) -> None:
-        self.mission, self.keys, self.web = mission, keys, web
+    def __init__(self, mission: Any | None, keys: Keys, web: WebHook | None,
+                 foxglove: Any | None = None) -> None:
+        self.mission, self.keys, self.web, self.foxglove = mission, keys, web, foxglove
         self.monitor = Monitor(target=mission.target.id if mission else None)
         self.windows: dict[str, tuple[float, float, dict[str, Any], str]] = {}
         self.events: list[str] = []
@@ -59,10 +65,18 @@ class Viewer:
     def handle(self, item: Any, now: float) -> None:
         """One inbox item (liveliness events and rejected payloads are ignored)."""
         msg = getattr(item, "message", None)
+        if self.foxglove is not None:
+            if msg is not None:
+                self.foxglove.write("view", item.key, msg, None, item.recv_time_ns)
+            elif hasattr(item, "alive"):
+                self.foxglove.write("view", "local/liveliness",
+                                    None, {"key": item.key, "alive": item.alive},
+                                    item.recv_time_ns)
         if msg is None:
             return
         self.monitor.on_message(item.key, msg, now)
-        self.web.on_message(item.key, msg, now)
+        if self.web is not None:
+            self.web.on_message(item.key, msg, now)
         if isinstance(msg, LinkCommand) and msg.action == "apply":
             group = msg.command_id.rsplit(".", 1)[0]
             if group not in self.windows:
@@ -118,8 +132,25 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as e:
         print(f"pfleet view: {e}", file=sys.stderr)
         return 2
-    if web is None:
-        print("pfleet view: --web off leaves nothing to show", file=sys.stderr)
+    fox = None
+    if args.foxglove is not None:
+        from basestation.foxglove_export import start_live
+        from basestation.web.hook import parse_web
+
+        try:
+            hp = parse_web(args.foxglove)
+            if hp is not None:
+                fox = start_live(hp[0], hp[1], mission)
+                logging.getLogger("pfleet.view").warning(
+                    "pfleet view: Foxglove live at ws://%s:%d", hp[0], hp[1])
+        except Exception as e:  # the SDK's own error types (port in use, bad host)
+            print(f"pfleet view: --foxglove: {e}", file=sys.stderr)
+            if web is not None:
+                web.close()
+            return 2
+    if web is None and fox is None:
+        print("pfleet view: --web off and no --foxglove leaves nothing to show",
+              file=sys.stderr)
         return 2
     try:
         try:
@@ -130,17 +161,20 @@ def run(args: argparse.Namespace) -> int:
         with mesh_cm as mesh:
             inbox = Inbox()
             mesh.subscribe(keys.everything(), inbox)
-            viewer = Viewer(mission, keys, web)
+            viewer = Viewer(mission, keys, web, fox)
             deadline = None if args.duration is None else time.time() + args.duration
             while not stop.is_set() and (deadline is None or time.time() < deadline):
                 for item in inbox.drain(2000):
                     viewer.handle(item, time.time())
                 now = time.time()
-                if web.due(now):
+                if web is not None and web.due(now):
                     web.publish(viewer.monitor, now, viewer.frame(now))
                 inbox.wait(0.05)
     finally:
-        web.close()
+        if web is not None:
+            web.close()
+        if fox is not None:
+            fox.server.stop()
     return 0
 
 

@@ -105,3 +105,54 @@ def test_run_figure(run):
     png = run_figure(run, s, m)
     data = png.read_bytes()
     assert png == run / "run.png" and data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+@pytest.mark.integration
+def test_live_foxglove_bridge_serves_what_it_is_fed():
+    """`pfleet view --foxglove`: the SDK's WebSocket server on 127.0.0.1 advertises the
+    channels the writer creates and sends a subscribed client their messages."""
+    import asyncio
+    import math
+    import time
+
+    import aiohttp
+
+    from basestation.foxglove_export import start_live
+    from basestation.mission import load
+    from protocol import VehicleState
+    from sim.loopback import free_port
+
+    port = free_port()
+    w = start_live("127.0.0.1", port, load("sim/missions/mission1.toml"))
+    st = VehicleState("a1", "agent", 1.0, 0.0, 0.0, 42.29, -71.74, math.pi / 2)
+
+    async def client() -> tuple[set[str], int]:
+        topics: dict[int, str] = {}
+        got = 0
+        async with aiohttp.ClientSession() as s, s.ws_connect(
+                f"http://127.0.0.1:{port}/",
+                protocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
+            end = time.time() + 5
+            while time.time() < end and got < 3:
+                w.write("test", "pfleet/a1/state", st, None, time.time_ns())
+                try:
+                    m = await ws.receive(timeout=0.2)
+                except TimeoutError:
+                    continue
+                if m.type == aiohttp.WSMsgType.TEXT:
+                    d = json.loads(m.data)
+                    if d.get("op") == "advertise":
+                        new = {c["id"]: c["topic"] for c in d["channels"]}
+                        topics.update(new)
+                        await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": i, "channelId": c} for i, c in enumerate(new)]}))
+                elif m.type == aiohttp.WSMsgType.BINARY:
+                    got += 1
+        return set(topics.values()), got
+
+    try:
+        topics, got = asyncio.run(client())
+    finally:
+        w.server.stop()
+    assert {"/vehicles/a1", "/scene"} <= topics
+    assert got >= 3

@@ -189,6 +189,12 @@ def test_server_gates_controls_and_answers_through_the_owner():
         with urllib.request.urlopen(url + "api/snapshot", timeout=5) as r:
             snap = json.loads(r.read())
         assert snap["mission"] == m.name and snap["controls"] is True
+        ws = urllib.request.Request(url + "ws", headers={
+            "Origin": "http://evil.example", "Connection": "Upgrade", "Upgrade": "websocket",
+            "Sec-WebSocket-Version": "13", "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="})
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(ws, timeout=5)
+        assert e.value.code == 403  # no cross-site WebSocket hijacking
         stop.set()
         th.join()
     finally:
@@ -251,3 +257,24 @@ def test_base_station_logs_silences(caplog):
     base.watch_silence(11.0)
     assert len([r for r in caplog.records if "not heard since" in r.getMessage()]) == 2
     assert base.events[-1].endswith("(10 s)")  # the views show the same lines
+
+
+def test_a_web_fault_never_reaches_the_base_station(caplog):
+    """A snapshot that cannot be built is logged; the loop's tick returns normally."""
+
+    class Broken:
+        mission = load(MISSION)
+        tracker = CommandTracker(mission, 0.0)
+        external, events = {}, []
+        monitor = None  # snapshot() fails on it
+
+    class Srv:
+        def pending(self):
+            return []
+
+        def publish(self, snap):
+            raise AssertionError("not reached")
+
+    hook = WebHook(Srv(), Broken.mission)
+    hook.tick(Broken(), 1.0)
+    assert "snapshot failed" in caplog.text

@@ -64,6 +64,7 @@ class WebHook:
         self.picture = Picture()
         self.seq = 0
         self.next_publish = 0.0
+        self._next_error = 0.0
         self.area = self.grid = None
         if mission is not None:
             a = mission.area
@@ -123,11 +124,25 @@ class WebHook:
 
     # ------------------------------------------------------------ base station
     def tick(self, base: Any, now: float) -> None:
-        """Base-station loop turn: apply queued controls, publish when due."""
-        for req, remote, fut in self.server.pending():
-            fut.set_result(self.apply(base, req, remote, now))
-        if self.due(now):
-            self.publish(base.monitor, now, self.frame(base, now))
+        """Base-station loop turn: apply queued controls, publish when due.
+
+        A fault in the web view is logged (at most every 10 s) and never reaches the
+        base station's loop.
+        """
+        try:
+            for req, remote, fut in self.server.pending():
+                try:
+                    reply = self.apply(base, req, remote, now)
+                except Exception as e:  # the page gets an answer whatever happened
+                    reply = {"ok": False, "error": f"{type(e).__name__}: {e}"}
+                    log.exception("web control %r failed", req)
+                fut.set_result(reply)
+            if self.due(now):
+                self.publish(base.monitor, now, self.frame(base, now))
+        except Exception:
+            if now >= self._next_error:
+                self._next_error = now + 10.0
+                log.exception("web view: snapshot failed (the base station goes on)")
 
     def frame(self, base: Any, now: float) -> Frame:
         """What the base station knows beyond what it heard."""

@@ -190,6 +190,9 @@ class WebServer:
                 self._clients[ws] = False
 
     async def _ws(self, req: web.Request) -> web.WebSocketResponse:
+        origin = req.headers.get("Origin")
+        if origin is not None and origin.split("://", 1)[-1] != req.host:
+            raise web.HTTPForbidden(text="cross-origin WebSocket refused")  # no hijacking
         if len(self._clients) >= MAX_CLIENTS:
             raise web.HTTPServiceUnavailable(text="too many viewers")
         ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_BODY)

@@ -18,7 +18,8 @@ Controls are refused (403) unless the server was started with ``controls=True`` 
 the request comes from this host (loopback address *and* a loopback or IP-literal
 ``Host``, against DNS rebinding) or carries the start-up token
 (``X-Pfleet-Token`` header). A request must be ``application/json`` and, if it has an
-``Origin``, same-origin (so another web page cannot post to it).
+``Origin``, same-origin (so another web page cannot post to it); a cross-origin
+WebSocket is refused as well.
 """
 
 from __future__ import annotations

@@ -267,6 +267,11 @@ def run(args: argparse.Namespace) -> int:
         shutil.copyfile(args.mission, run_dir / "mission.toml")
     stop = stop_event()
     keys = Keys(prefix)
+    try:  # before the mission clock starts: serving the page costs the mission no time
+        web = WebHook.start(args.web, mission, controls=True, default=args.web_default)
+    except (OSError, ValueError) as e:
+        print(f"pfleet base: {e}", file=sys.stderr)
+        return 2
     t0 = time.time()
     deadline = t0 + args.duration if args.duration is not None else None
     meta = {"process": "base", "role": "base", "mission": mission.name, "t0": repr(t0),
@@ -275,6 +280,8 @@ def run(args: argparse.Namespace) -> int:
         mesh_cm = Mesh(zenoh_spec(args), keys)
     except (MeshConfigError, Exception) as e:  # zenoh raises its own error types
         print(f"pfleet base: cannot open the Zenoh session: {e}", file=sys.stderr)
+        if web is not None:
+            web.close()
         return 2
     with mesh_cm as mesh, LogWriter(run_dir / "base.mcap", metadata=meta) as log:
         inbox = Inbox(keep_rejected=True)
@@ -283,11 +290,7 @@ def run(args: argparse.Namespace) -> int:
         mesh.watch_liveliness(keys.liveliness(), inbox)
         mesh.watch_transports(inbox)
         base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every)
-        try:
-            base.web = WebHook.start(args.web, mission, controls=True, default=args.web_default)
-        except (OSError, ValueError) as e:
-            print(f"pfleet base: {e}", file=sys.stderr)
-            return 2
+        base.web = web
         base.note(f"mission {mission.name} started: {len(mission.vehicles)} vehicles, "
                   f"{len(mission.dropouts)} scheduled link-loss windows, recording to "
                   f"{run_dir / 'base.mcap'}")

@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import logging
 import secrets
+import threading
+import time
 from typing import Any
 
 from basestation.monitor import Monitor
@@ -25,6 +27,8 @@ log = logging.getLogger("pfleet.web")
 #: seconds between snapshots (4 Hz; the issue asks for >= 2 Hz)
 PUBLISH_S = 0.25
 DEFAULT_WEB = "127.0.0.1:8765"
+#: the default address is served this long after start (see WebHook.start)
+BACKGROUND_DELAY_S = 1.0
 #: commands listed on the page (newest first)
 COMMANDS_SHOWN = 24
 
@@ -59,8 +63,10 @@ def area_box(area: Any, margin: float = 0.25,
 class WebHook:
     """A started :class:`basestation.web.server.WebServer` and what it shows."""
 
-    def __init__(self, server: Any, mission: Any | None = None, url: str = "") -> None:
-        self.server, self.url = server, url
+    def __init__(self, server: Any, mission: Any | None = None,
+                 url: str = "(starting)") -> None:
+        self.server, self.url = server, url  # server None: still starting (start())
+        self._starter: threading.Thread | None = None
         self.picture = Picture()
         self.seq = 0
         self.next_publish = 0.0
@@ -75,27 +81,47 @@ class WebHook:
     @classmethod
     def start(cls, where: str | None, mission: Any | None, *, controls: bool,
               name: str = "pfleet base", default: str = DEFAULT_WEB) -> WebHook | None:
-        """Parse ``--web``, start the server, print where it is; None for ``off``.
+        """Parse ``--web``, start the server, log where it is; None for ``off``.
 
-        ``where`` None means ``default``, and a free port if that one is taken (a second
-        base station or viewer on the host); an address given explicitly must bind
-        (OSError otherwise).
+        An address given explicitly must bind: this waits for it (OSError otherwise).
+        ``where`` None means ``default``, started in the background after
+        :data:`BACKGROUND_DELAY_S` (importing aiohttp takes ~0.5 s of the interpreter,
+        which must not delay the base station's session and first commands), on a free
+        port if that one is taken (a second base station or viewer on the host).
         """
-        from basestation.web.server import WebServer
-
         hp = parse_web(where if where is not None else default)
         if hp is None:
             return None
+        hook = cls(None, mission)
         token = secrets.token_urlsafe(16) if controls else ""
+        if where is not None:
+            hook._serve(hp, token, controls, name, fallback=False)
+        else:
+            hook._starter = threading.Thread(target=hook._serve, name="pfleet-web-start",
+                                             args=(hp, token, controls, name, True),
+                                             daemon=True)
+            hook._starter.start()
+        return hook
+
+    def _serve(self, hp: tuple[str, int], token: str, controls: bool, name: str,
+               fallback: bool) -> None:
+        if fallback:
+            time.sleep(BACKGROUND_DELAY_S)
+        from basestation.web.server import WebServer
+
         server = WebServer(hp[0], hp[1], controls=controls, token=token)
         try:
             url = server.start()
         except OSError as e:
-            if where is not None:
+            if not fallback:
                 raise
             log.warning("%s: %s; serving on a free port instead", name, e)
             server = WebServer(hp[0], 0, controls=controls, token=token)
-            url = server.start()
+            try:
+                url = server.start()
+            except OSError as e2:
+                log.error("%s: no web view: %s", name, e2)
+                return
         msg = f"{name}: web view at {url}"
         if controls:
             msg += (f" (controls from this host; from another host open {url}?token={token})"
@@ -104,7 +130,8 @@ class WebHook:
         else:
             msg += " (read-only)"
         log.warning("%s", msg)  # WARNING: shown even at the quiet log level of a tty view
-        return cls(server, mission, url)
+        self.url = url
+        self.server = server  # last: the loop uses the server once it is set
 
     def on_message(self, key: str, msg: Any, now: float) -> None:
         """A valid message heard by the loop."""
@@ -118,7 +145,9 @@ class WebHook:
         return True
 
     def publish(self, monitor: Monitor, now: float, frame: Frame) -> None:
-        """Hand the server a snapshot."""
+        """Hand the server a snapshot (none while it is starting)."""
+        if self.server is None:
+            return
         self.seq += 1
         self.server.publish(snapshot(monitor, self.picture, now, frame, self.seq))
 
@@ -129,6 +158,8 @@ class WebHook:
         A fault in the web view is logged (at most every 10 s) and never reaches the
         base station's loop.
         """
+        if self.server is None:
+            return
         try:
             for req, remote, fut in self.server.pending():
                 try:
@@ -179,8 +210,11 @@ class WebHook:
         return {"ok": True, "ids": ids, "what": what}
 
     def close(self) -> None:
-        """Stop the server."""
-        self.server.close()
+        """Stop the server (after its start, if that is still going on)."""
+        if self._starter is not None:
+            self._starter.join(timeout=5.0)
+        if self.server is not None:
+            self.server.close()
 
 
 def commands(outbox: Any) -> tuple[dict[str, Any], ...]:

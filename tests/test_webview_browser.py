@@ -2,10 +2,10 @@
 
 Debian's ``chromium`` driven by Playwright (``.ci/run`` installs chromium where it can;
 ``PFLEET_CHROMIUM`` names another binary). One ``pfleet loopback --web`` run (mission 1,
-2 agents, no scheduled dropout) is shared: ``pfleet view`` shows it read-only, then the
-base station's page loads, shows the vehicles, updates at >= 2 Hz, and a click on
-"Dropout all links for 4 s" gives acknowledged link commands and a link-loss window in
-the run's summary.json.
+2 agents, no scheduled dropout) is shared, in this order: the base station's page
+loads, shows the vehicles, updates at >= 2 Hz, and a click on "Dropout all links for
+4 s" gives acknowledged link commands; ``pfleet view`` shows the fleet read-only; when
+the run ends, the click is a link-loss window in its summary.json.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ sync_api = pytest.importorskip("playwright.sync_api",
                                reason="playwright not installed (pip install -e '.[dev]')")
 
 ROOT = Path(__file__).resolve().parents[1]
-DURATION_S = 16.0  # startup ~2 s, then the click at ~5 s, its 4 s window, acks, margin
+DURATION_S = 16.0  # startup, the page and its click (~5 s), pfleet view (~6 s), margin
 DROPOUT_S = 4
 
 
@@ -70,7 +70,7 @@ def fleet(tmp_path_factory):
     try:
         _wait(lambda: _get(url) == 200 or proc.poll() is not None, 30, "the web view")
         assert proc.poll() is None, proc.communicate()[0]
-        yield proc, run_dir, url
+        yield proc, run_dir, url, {}
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
@@ -93,8 +93,44 @@ def _rows(page, table: str) -> list[dict[str, str]]:
         f"#{table} tbody tr", "rs => rs.map(r => ({...r.dataset, text: r.innerText}))")
 
 
+def test_base_station_page_shows_updates_and_drops_links(fleet, browser):
+    _, _, url, _ = fleet
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    # the vehicles, heard (mode from the autopilot), and their estimates
+    page.wait_for_selector("#vehicles tr[data-vehicle=a2] >> text=AUTO", timeout=15_000)
+    assert {r["vehicle"] for r in _rows(page, "vehicles")} == {"a1", "a2", "t"}
+    page.wait_for_selector("#estimates tr[data-agent=a1]", timeout=15_000)
+    # updates: the snapshot counter moves, at >= 2 Hz (the page measures its arrivals)
+    seq0 = int(page.inner_text("#seq"))
+    time.sleep(2.0)
+    seq1 = int(page.inner_text("#seq"))
+    assert seq1 - seq0 >= 4, (seq0, seq1)  # >= 2 Hz over 2 s (the server sends 4 Hz)
+    assert float(page.inner_text("#rate")) >= 2.0
+    # dropout: the control's accessible name says what it does
+    page.fill("#ctl-secs", str(DROPOUT_S))
+    t_click = time.time()
+    page.get_by_role("button", name=f"Dropout all links for {DROPOUT_S} s").click()
+    try:  # acks within a second on an idle machine; a loaded one (8 helpers) is slower
+        page.wait_for_function(
+            """() => [...document.querySelectorAll('#commands tbody tr')].filter(r =>
+                 r.innerText.includes('link dropout *') && r.dataset.state === 'acked'
+               ).length == 2""", timeout=15_000)
+    except sync_api.TimeoutError:
+        raise AssertionError((page.inner_text("#ctl-reply"), _rows(page, "commands"),
+                              page.inner_text("#events"))) from None
+    assert "LINK LOSS" in page.inner_text("#linkstate")
+    assert "sent: dropout on * for 4 s" in page.inner_text("#ctl-reply")
+    assert page.locator("#links td.lossy").count() == 2  # a1>a2 and a2>a1 carry the rule
+    assert not errors, errors
+    page.close()
+    fleet[3]["t_click"] = t_click
+
+
 def test_pfleet_view_is_read_only(fleet, browser):
-    _, run_dir, _ = fleet
+    _, run_dir, _, _ = fleet
     port = free_port()
     view = subprocess.Popen([sys.executable, "-m", "pfleet_cli", "view", "--run-dir",
                              str(run_dir), "--web", f"127.0.0.1:{port}", "--no-multicast-scouting"],
@@ -119,35 +155,10 @@ def test_pfleet_view_is_read_only(fleet, browser):
     assert view.returncode == 0, out
 
 
-def test_base_station_page_shows_updates_and_drops_links(fleet, browser):
-    proc, run_dir, url = fleet
-    page = browser.new_page(viewport={"width": 1400, "height": 900})
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(url)
-    # the vehicles, heard (mode from the autopilot), and their estimates
-    page.wait_for_selector("#vehicles tr[data-vehicle=a2] >> text=AUTO", timeout=15_000)
-    assert {r["vehicle"] for r in _rows(page, "vehicles")} == {"a1", "a2", "t"}
-    page.wait_for_selector("#estimates tr[data-agent=a1]", timeout=15_000)
-    # updates: the snapshot counter moves, at >= 2 Hz (the page measures its arrivals)
-    seq0 = int(page.inner_text("#seq"))
-    time.sleep(2.0)
-    seq1 = int(page.inner_text("#seq"))
-    assert seq1 - seq0 >= 4, (seq0, seq1)  # >= 2 Hz over 2 s (the server sends 4 Hz)
-    assert float(page.inner_text("#rate")) >= 2.0
-    # dropout: the control's accessible name says what it does
-    page.fill("#ctl-secs", str(DROPOUT_S))
-    t_click = time.time()
-    page.get_by_role("button", name=f"Dropout all links for {DROPOUT_S} s").click()
-    page.wait_for_function(
-        """() => [...document.querySelectorAll('#commands tbody tr')].filter(r =>
-             r.innerText.includes('link dropout *') && r.dataset.state === 'acked').length == 2""",
-        timeout=8_000)
-    assert "LINK LOSS" in page.inner_text("#linkstate")
-    assert "sent: dropout on * for 4 s" in page.inner_text("#ctl-reply")
-    assert page.locator("#links td.lossy").count() == 2  # a1>a2 and a2>a1 carry the rule
-    assert not errors, errors
-    page.close()
+def test_the_click_is_a_link_loss_window_in_the_summary(fleet):
+    proc, run_dir, _, shared = fleet
+    assert "t_click" in shared, "the page test did not click"
+    t_click = shared["t_click"]
     out, _ = proc.communicate(timeout=DURATION_S + 30)
     assert proc.returncode == 0, out
     summary = json.loads((run_dir / "summary.json").read_text())

@@ -278,3 +278,28 @@ def test_a_web_fault_never_reaches_the_base_station(caplog):
     hook = WebHook(Srv(), Broken.mission)
     hook.tick(Broken(), 1.0)
     assert "snapshot failed" in caplog.text
+
+
+def test_snapshots_at_4_hz_on_the_loop_clock():
+    """The hook hands the server a snapshot every 0.25 s of the loop's clock (>= 2 Hz)."""
+    m = load(MISSION)
+
+    class Srv:
+        sent: list[float] = []
+
+        def pending(self):
+            return []
+
+        def publish(self, snap):
+            self.sent.append(snap["time"])
+
+    class Base:
+        mission, tracker, external, events = m, CommandTracker(m, 0.0), {}, []
+        monitor = Monitor()
+
+    srv = Srv()
+    hook = WebHook(srv, m)
+    for i in range(200):  # 10 s of a 20 Hz loop
+        hook.tick(Base(), 100.0 + i * 0.05)
+    assert len(srv.sent) == 40
+    assert max(np.diff(srv.sent)) == pytest.approx(0.25)

@@ -172,6 +172,8 @@ function render() {
       const td = el("td", `${fmt(c.rate)}/s · ${c.drop_pct === null ? "-" : fmt(c.drop_pct, 0) + " %"}` +
                           (c.rules.length ? ` · ${c.rules.join(",")}` : ""));
       td.setAttribute("aria-label", `link ${a} to ${b}`);
+      td.title = "click: choose this link in the controls";
+      td.onclick = () => { $("ctl-from").value = a; $("ctl-to").value = b; labelButtons(); };
       if (c.rules.length || (c.drop_pct || 0) > 50) td.className = "lossy";
       tr.appendChild(td);
     }

@@ -10,6 +10,8 @@
 * ``pfleet log export RUN_DIR --foxglove --out FILE.mcap``: Foxglove schemas (see
   :mod:`basestation.foxglove_export`); ``--csv --out DIR``: tables (states,
   estimates, bearings, link commands, acks) for a spreadsheet or pandas.
+* ``pfleet log plot RUN_DIR [--out FILE.png]``: the run's figure
+  (:mod:`basestation.run_figure`, what ``pfleet loopback`` draws).
 
 Record times are the logs' own (receive) times; a record heard by several processes
 (a state is recorded by each receiver) is exported once (first heard).
@@ -344,7 +346,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="pfleet log",
         description="Inspect and convert run logs (RUN_DIR/*.mcap): info, cat, export.")
-    sub = p.add_subparsers(dest="cmd", required=True, metavar="info|cat|export")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="info|cat|export|plot")
     i = sub.add_parser("info", help="what is in a run: files, processes, topics, rates, gaps",
                        description="Summarise a run directory or one log (like ros2 bag info).")
     i.add_argument("path", metavar="RUN_DIR|FILE.mcap")
@@ -365,6 +367,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     fmt.add_argument("--csv", action="store_true", help="CSV tables into the --out directory")
     e.add_argument("--out", required=True, metavar="FILE.mcap|DIR", help="output")
     e.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    f = sub.add_parser("plot", help="the run's figure: tracks, estimates, error over time",
+                       description="Draw the run's figure (what pfleet loopback writes): the "
+                                   "map with tracks and estimates, the error over time with "
+                                   "the link-loss windows shaded. Needs RUN_DIR/mission.toml.")
+    f.add_argument("path", metavar="RUN_DIR")
+    f.add_argument("--out", default=None, metavar="FILE.png", help="default RUN_DIR/run.png")
     return p.parse_args(argv)
 
 
@@ -380,6 +388,16 @@ def main(argv: list[str] | None = None) -> int:
                 cat(args.path, args.topic, args.type, args.limit, sys.stdout)
             except BrokenPipeError:  # | head
                 return 0
+        elif args.cmd == "plot":
+            from basestation.mission import MissionError
+            from basestation.run_figure import plot_run
+
+            if not (Path(args.path) / "mission.toml").is_file():
+                raise LogToolError(f"{args.path}: no mission.toml (not a run directory?)")
+            try:
+                print(f"figure: {plot_run(args.path, args.out)}")
+            except MissionError as e:
+                raise LogToolError(f"{args.path}/mission.toml: {e}") from None
         elif args.foxglove:
             from basestation.foxglove_export import export
 

@@ -15,8 +15,9 @@ own, loopback names it, its exit status and the last lines of its output
 (``RUN_DIR/logs/<name>.log``), stops the rest and exits 1. Finally it writes
 ``RUN_DIR/summary.json`` (computed from the recorded logs, :mod:`basestation.summary`)
 and prints it as a table, then draws ``RUN_DIR/run.png`` (tracks, estimates, error
-over time with the link-loss windows shaded: :mod:`sim.run_figure`) and prints its
-path. Also written: ``RUN_DIR/mission.toml`` (the fleet actually
+over time with the link-loss windows shaded: :mod:`basestation.run_figure`) and prints its
+path (not after Ctrl-C, which should stop at once: ``pfleet log plot RUN_DIR`` draws
+it). Also written: ``RUN_DIR/mission.toml`` (the fleet actually
 run) and ``RUN_DIR/fleet.json`` (pids, endpoints: ``pfleet dropout --run-dir`` uses it).
 """
 
@@ -43,12 +44,12 @@ from basestation.document import to_document
 from basestation.layout import with_agents
 from basestation.mission import Mission, MissionError, link_spec
 from basestation.mission import load as load_mission
+from basestation.run_figure import run_figure
 from basestation.summary import summarize, table
 from basestation.web.hook import add_web_args, parse_web
 from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
 from sim.missions import agent_config as mission_agent_config
-from sim.run_figure import run_figure
 
 GRACE_S = 3.0  # SIGTERM -> SIGKILL (for up to 12 processes; 0.25 s more per process beyond)
 STARTUP_S = 1.0  # vehicle sims first, then the vehicle processes, then the base station
@@ -413,10 +414,13 @@ def run(args: argparse.Namespace) -> int:
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(table(summary))
     print(f"summary: {run_dir / 'summary.json'}")
-    try:
-        print(f"figure: {run_figure(run_dir, summary, m)}")
-    except Exception as e:  # a picture must never cost the run's summary or exit code
-        print(f"pfleet loopback: no figure: {type(e).__name__}: {e}", file=sys.stderr)
+    if outcome == "interrupted":  # Ctrl-C means "stop now": the picture can wait
+        print(f"figure: not drawn after Ctrl-C; `pfleet log plot {run_dir}` draws it")
+    else:
+        try:
+            print(f"figure: {run_figure(run_dir, summary, m)}")
+        except Exception as e:  # a picture must never cost the run's summary or exit code
+            print(f"pfleet loopback: no figure: {type(e).__name__}: {e}", file=sys.stderr)
     silent = sorted({r["agent"] for r in summary["rows"] if not r["estimates"]})
     if code == 0 and silent:
         # A run that recorded no estimate is a failure, not a table of dashes.

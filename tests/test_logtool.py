@@ -96,8 +96,8 @@ def test_export_csv(run, tmp_path):
 def test_run_figure(run):
     """The loopback figure from a run's logs (here a generated one) and its summary."""
     from basestation.mission import load
+    from basestation.run_figure import run_figure
     from basestation.summary import summarize
-    from sim.run_figure import run_figure
 
     m = load(run / "mission.toml")
     s = summarize(run, ["a1", "a2"], "t", [f.name for f in m.agent.filters], m.prefix)
@@ -105,6 +105,11 @@ def test_run_figure(run):
     png = run_figure(run, s, m)
     data = png.read_bytes()
     assert png == run / "run.png" and data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    # `pfleet log plot`: the same for a run without summary.json (computed from the logs)
+    out = run.parent / "plot.png"
+    assert logtool.main(["plot", str(run), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert logtool.main(["plot", str(run.parent)]) == 2  # no mission.toml
 
 
 @pytest.mark.integration

@@ -130,6 +130,9 @@ def test_base_station_page_shows_updates_and_drops_links(fleet, browser):
     assert "LINK LOSS" in page.inner_text("#linkstate")
     assert "sent: dropout on * for 4 s" in page.inner_text("#ctl-reply")
     assert page.locator("#links td.lossy").count() == 2  # a1>a2 and a2>a1 carry the rule
+    # choosing one link (a click on its matrix cell) names it in the control
+    page.get_by_label("link a1 to a2").click()
+    assert page.get_by_role("button", name=f"Dropout a1>a2 for {DROPOUT_S} s").is_visible()
     assert not errors, errors
     page.close()
     fleet[3]["t_click"] = t_click

@@ -28,7 +28,7 @@ log = logging.getLogger("pfleet.web")
 PUBLISH_S = 0.25
 DEFAULT_WEB = "127.0.0.1:8765"
 #: the default address is served this long after start (see WebHook.start)
-BACKGROUND_DELAY_S = 1.0
+BACKGROUND_DELAY_S = 3.0
 #: commands listed on the page (newest first)
 COMMANDS_SHOWN = 24
 

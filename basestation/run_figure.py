@@ -1,6 +1,7 @@
 """A picture of one run: tracks, estimates and error over time (``RUN_DIR/run.png``).
 
-``pfleet loopback`` writes it at the end of every run and prints its path. Left: the
+``pfleet loopback`` writes it at the end of every run and prints its path;
+``pfleet log plot RUN_DIR`` draws it for any run with a ``mission.toml``. Left: the
 map in local metres -- each vehicle's track from its own log (the target's is the
 ground truth), each filter's estimate track of the first agent, the search area.
 Right: each agent's and filter's error (distance of the estimate's mean from the
@@ -44,8 +45,30 @@ def _estimates(run_dir: Path, agent: str) -> dict[str, list[tuple]]:
     return est
 
 
-def run_figure(run_dir: str | Path, summary: dict[str, Any], mission: Any) -> Path:
-    """Draw ``RUN_DIR/run.png`` from the logs and ``summary`` (its t0, link windows)."""
+def plot_run(run_dir: str | Path, out: str | Path | None = None) -> Path:
+    """``pfleet log plot``: the figure of any run directory with a ``mission.toml``.
+
+    Uses the run's ``summary.json`` when there is one (loopback), else computes the
+    summary from the logs (a field run, a generated one).
+    """
+    import json
+
+    from basestation.mission import load
+    from basestation.summary import summarize
+
+    run_dir = Path(run_dir)
+    mission = load(run_dir / "mission.toml")
+    f = run_dir / "summary.json"
+    summary = json.loads(f.read_text()) if f.is_file() else summarize(
+        run_dir, [v.id for v in mission.agents], mission.target.id,
+        [x.name for x in mission.agent.filters], mission.prefix)
+    return run_figure(run_dir, summary, mission, out)
+
+
+def run_figure(run_dir: str | Path, summary: dict[str, Any], mission: Any,
+               out: str | Path | None = None) -> Path:
+    """Draw ``out`` (default ``RUN_DIR/run.png``) from the logs and ``summary``
+    (its t0 and link windows)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -108,7 +131,7 @@ def run_figure(run_dir: str | Path, summary: dict[str, Any], mission: Any) -> Pa
     ax_err.grid(True, which="both", alpha=0.3)
     ax_err.legend(fontsize=7, ncol=2, loc="upper right")
     fig.tight_layout()
-    out = run_dir / FILENAME
+    out = Path(out) if out is not None else run_dir / FILENAME
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out

@@ -34,11 +34,12 @@ def _tracks(run_dir: Path, vehicles: list[str], keys: Keys) -> dict[str, list[tu
     return out
 
 
-def _estimates(run_dir: Path, agent: str) -> dict[str, list[tuple]]:
+def _estimates(run_dir: Path, agent: str, filters: list[str],
+               keys: Keys) -> dict[str, list[tuple]]:
     p = run_dir / f"{agent}.mcap"
     est: dict[str, list[tuple]] = defaultdict(list)
     if p.is_file():
-        for r in read_log(p):
+        for r in read_log(p, [keys.estimate(agent, f) for f in filters]):  # decode only these
             m = r.message
             if isinstance(m, Estimate) and m.agent == agent:
                 est[m.filter].append((m.time, float(m.mean[0]), float(m.mean[1])))
@@ -100,7 +101,7 @@ def run_figure(run_dir: str | Path, summary: dict[str, Any], mission: Any,
                     else 1.2, label=f"{v.id} ({'truth' if v.id == target else v.role})")
         ax_map.plot(tr[-1][1], tr[-1][2], marker="^", color=c, ms=8)
     for ai, ag in enumerate(agents):
-        est = _estimates(run_dir, ag)
+        est = _estimates(run_dir, ag, filters, keys)
         c = colour[ag]
         for fi, f in enumerate(filters):
             e = est.get(f, [])

@@ -150,6 +150,8 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
     assert s["outcome"] == "done" and s["crashed"] == []
     assert len(s["rows"]) == 6
     assert "RMSE m" in p.stdout and "a2     pf-spread" in p.stdout
+    assert f"figure: {run / 'run.png'}" in p.stdout  # the run's picture (run_figure)
+    assert (run / "run.png").read_bytes()[:4] == b"\x89PNG"
 
     windows = _windows(run)
     assert len(windows) == 1 and windows[0][1] - windows[0][0] == pytest.approx(10.0, abs=0.2)

@@ -183,5 +183,9 @@ def test_the_click_is_a_link_loss_window_in_the_summary(fleet):
     assert "pfleet.base INFO a1 acked link dropout *" in log
     assert "pfleet.base INFO a2 acked link dropout *" in log
     assert "pfleet.base INFO web control from 127.0.0.1: dropout on * for 4 s" in log
-    # and loopback drew the run
-    assert f"figure: {run_dir / 'run.png'}" in out and (run_dir / "run.png").stat().st_size
+    # after Ctrl-C loopback leaves the figure to `pfleet log plot`, which draws it
+    assert f"`pfleet log plot {run_dir}` draws it" in out
+    from basestation.logtool import main as log_main
+
+    assert log_main(["plot", str(run_dir)]) == 0
+    assert (run_dir / "run.png").read_bytes()[:4] == b"\x89PNG"

@@ -14,7 +14,10 @@ get SIGTERM if this process dies (``PR_SET_PDEATHSIG``). When a child exits on i
 own, loopback names it, its exit status and the last lines of its output
 (``RUN_DIR/logs/<name>.log``), stops the rest and exits 1. Finally it writes
 ``RUN_DIR/summary.json`` (computed from the recorded logs, :mod:`basestation.summary`)
-and prints it as a table. Also written: ``RUN_DIR/mission.toml`` (the fleet actually
+and prints it as a table, then draws ``RUN_DIR/run.png`` (tracks, estimates, error
+over time with the link-loss windows shaded: :mod:`basestation.run_figure`) and prints its
+path (not after Ctrl-C, which should stop at once: ``pfleet log plot RUN_DIR`` draws
+it). Also written: ``RUN_DIR/mission.toml`` (the fleet actually
 run) and ``RUN_DIR/fleet.json`` (pids, endpoints: ``pfleet dropout --run-dir`` uses it).
 """
 
@@ -41,7 +44,9 @@ from basestation.document import to_document
 from basestation.layout import with_agents
 from basestation.mission import Mission, MissionError, link_spec
 from basestation.mission import load as load_mission
+from basestation.run_figure import run_figure
 from basestation.summary import summarize, table
+from basestation.web.hook import add_web_args, parse_web
 from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
 from sim.missions import agent_config as mission_agent_config
@@ -79,6 +84,16 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _port_free(host: str, port: int) -> bool:
+    """Whether ``host:port`` (TCP) can be bound right now."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
 
 
 def parse_schedule(text: str, agents: list[str]) -> tuple[LinkSpec, ...]:
@@ -147,13 +162,15 @@ def _pfleet(*args: str) -> list[str]:
 
 
 def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
-         duration: float, sensor: str = "simulated", insecure: bool = False) -> Fleet:
+         duration: float, sensor: str = "simulated", insecure: bool = False,
+         web: str = "off") -> Fleet:
     """Write configs and the mission into ``run_dir``; the processes to start (not started).
 
     ``sensor`` ``krakensdr`` / ``net``: the agents read their bearings through that real
     driver from one ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them.
     Secure unless ``insecure``: a throwaway fleet CA in ``RUN_DIR/keys``, mutual TLS
-    (``tls/`` endpoints), access control and signed commands (docs/security.md)."""
+    (``tls/`` endpoints), access control and signed commands (docs/security.md).
+    ``web``: the base station's ``--web``."""
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config").mkdir(exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
@@ -197,7 +214,7 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             logs / "doa-sim.log", "doa-sim"))
     base_args = ["base", "--mission", str(mission_file), "--run-dir", str(run_dir),
                  "--listen", fleet.endpoints["base"], "--no-multicast-scouting",
-                 "--view", view]
+                 "--view", view, "--web", web]
     base_args += (["--insecure"] if keys is None else
                   ["--keys", str(keys), "--state-dir", str(run_dir / "state")])
     for n in names:
@@ -344,6 +361,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="bench mode: plain TCP, no access control, unsigned commands "
                         "(default: a throwaway fleet CA in RUN_DIR/keys, mutual TLS, signed "
                         "commands; docs/security.md)")
+    add_web_args(p)
     return p.parse_args(argv)
 
 
@@ -385,14 +403,24 @@ def run(args: argparse.Namespace) -> int:
     if args.insecure:
         print("pfleet loopback: WARNING --insecure: plain TCP, unsigned commands; anyone on "
               "this host can command the fleet", file=sys.stderr)
+    try:
+        web = parse_web(args.web if args.web is not None else args.web_default)
+    except ValueError as e:
+        print(f"pfleet loopback: {e}", file=sys.stderr)
+        return 2
+    if web is not None and (web[1] == 0 or (args.web is None and not _port_free(*web))):
+        web = (web[0], free_port())  # port 0, or the default one is taken
+    web_arg = "off" if web is None else f"{web[0]}:{web[1]}"
     fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor,
-                 args.insecure)
+                 args.insecure, web_arg)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     outcome, dead = "interrupted", []
     sensor = "" if args.sensor == "simulated" else f", sensor {args.sensor}"
     print(f"pfleet loopback: {m.name}, {k} agents, {args.duration:g} s{sensor}, run dir "
           f"{run_dir}", flush=True)
+    if web is not None:
+        print(f"pfleet loopback: live web view at http://{web[0]}:{web[1]}/", flush=True)
     try:
         outcome, dead = supervise(fleet, args.duration, stop)
     finally:
@@ -423,6 +451,13 @@ def run(args: argparse.Namespace) -> int:
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(table(summary))
     print(f"summary: {run_dir / 'summary.json'}")
+    if outcome == "interrupted":  # Ctrl-C means "stop now": the picture can wait
+        print(f"figure: not drawn after Ctrl-C; `pfleet log plot {run_dir}` draws it")
+    else:
+        try:
+            print(f"figure: {run_figure(run_dir, summary, m)}")
+        except Exception as e:  # a picture must never cost the run's summary or exit code
+            print(f"pfleet loopback: no figure: {type(e).__name__}: {e}", file=sys.stderr)
     silent = sorted({r["agent"] for r in summary["rows"] if not r["estimates"]})
     if code == 0 and silent:
         # A run that recorded no estimate is a failure, not a table of dashes.

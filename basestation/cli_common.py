@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import signal
 import sys
 import threading
@@ -79,6 +81,30 @@ def fleet_security(args: argparse.Namespace, id_: str, prefix: str, run_dir: Pat
     except SecurityError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return None
+
+
+def fleet_info(run_dir: str | None) -> dict[str, Any]:
+    """A loopback run's fleet.json (endpoints, prefix, keys, insecure), if there is one."""
+    if not run_dir:
+        return {}
+    f = Path(run_dir) / "fleet.json"
+    if not f.is_file():
+        return {}
+    with contextlib.suppress(ValueError, OSError):
+        d = json.loads(f.read_text())
+        return d if isinstance(d, dict) else {}
+    return {}
+
+
+def use_fleet_info(args: argparse.Namespace, info: dict[str, Any]) -> None:
+    """Fill ``--connect`` and (unless ``--keys`` / ``--insecure``) the security of a tool
+    from a loopback run's fleet.json, so ``--run-dir`` alone joins that fleet."""
+    endpoints = [str(e) for e in info.get("endpoints", [])]
+    if endpoints and not args.connect:
+        args.connect = endpoints
+    if args.keys is None and not args.insecure:  # a loopback run's throwaway fleet keys
+        args.keys = info.get("keys")
+        args.insecure = bool(info.get("insecure", False))
 
 
 def stop_event() -> threading.Event:

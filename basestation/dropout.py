@@ -18,14 +18,20 @@ named), 2 on bad arguments.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from basestation.cli_common import add_security_args, add_zenoh_args, fleet_security, zenoh_spec
+from basestation.cli_common import (
+    add_security_args,
+    add_zenoh_args,
+    fleet_info,
+    fleet_security,
+    use_fleet_info,
+    zenoh_spec,
+)
 from basestation.mission import MissionError, parse_links
 from basestation.tracker import Entry, Outbox, receivers
 from protocol import CommandAck, Keys, LinkCommand, MessageError, validate_link_spec
@@ -98,19 +104,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def _fleet_info(run_dir: str | None) -> dict[str, Any]:
-    """A loopback run's fleet.json (endpoints, prefix, keys, insecure), if there is one."""
-    if not run_dir:
-        return {}
-    f = Path(run_dir) / "fleet.json"
-    if not f.is_file():
-        return {}
-    with contextlib.suppress(ValueError, OSError):
-        d = json.loads(f.read_text())
-        return d if isinstance(d, dict) else {}
-    return {}
-
-
 def run(args: argparse.Namespace) -> int:
     """Send, wait for acks, report; returns the exit code."""
     from protocol.inbox import Inbox
@@ -123,13 +116,8 @@ def run(args: argparse.Namespace) -> int:
     except (MissionError, MessageError, argparse.ArgumentTypeError) as e:
         print(f"pfleet dropout: {e}", file=sys.stderr)
         return 2
-    info = _fleet_info(args.run_dir)
-    endpoints = [str(e) for e in info.get("endpoints", [])]
-    if endpoints and not args.connect:
-        args.connect = endpoints
-    if args.keys is None and not args.insecure:  # a loopback run's throwaway fleet keys
-        args.keys = info.get("keys")
-        args.insecure = bool(info.get("insecure", False))
+    info = fleet_info(args.run_dir)
+    use_fleet_info(args, info)
     keys = Keys(args.prefix or info.get("prefix") or "pfleet")
     security = fleet_security(args, args.id, keys.prefix,
                               Path(args.run_dir) if args.run_dir else None, "pfleet dropout")

@@ -21,8 +21,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from basestation.cli_common import add_zenoh_args, stop_event, zenoh_spec
-from basestation.dropout import _fleet_endpoints
+from basestation.cli_common import (
+    add_security_args,
+    add_zenoh_args,
+    fleet_info,
+    fleet_security,
+    stop_event,
+    use_fleet_info,
+    zenoh_spec,
+)
 from basestation.mission import MissionError, load
 from basestation.monitor import Monitor
 from basestation.web.hook import WebHook, add_web_args
@@ -49,6 +56,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="also serve the fleet live to Foxglove (open connection "
                         "ws://HOST:PORT in Foxglove), e.g. 127.0.0.1:8767")
     add_zenoh_args(p)
+    add_security_args(p, default_id="view")
     return p.parse_args(argv)
 
 
@@ -120,11 +128,15 @@ def run(args: argparse.Namespace) -> int:
         except MissionError as e:
             print(f"pfleet view: {e}", file=sys.stderr)
             return 2
-    endpoints, fleet_prefix = _fleet_endpoints(args.run_dir)
-    if endpoints and not args.connect:
-        args.connect = endpoints
+    info = fleet_info(args.run_dir)
+    if info.get("endpoints") and not args.connect:
         args.no_listen = not args.listen
-    keys = Keys(args.prefix or fleet_prefix or (mission.prefix if mission else "pfleet"))
+    use_fleet_info(args, info)
+    keys = Keys(args.prefix or info.get("prefix") or (mission.prefix if mission else "pfleet"))
+    # an observer identity (it may listen, never put): the fleet's ACL lets it in
+    security = fleet_security(args, args.id, keys.prefix, None, "pfleet view")
+    if security is None:
+        return 2
     stop = stop_event()
     try:
         web = WebHook.start(args.web, mission, controls=False, name="pfleet view",
@@ -154,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         try:
-            mesh_cm = Mesh(zenoh_spec(args), keys)
+            mesh_cm = Mesh(security.zenoh_config(zenoh_spec(args)), keys)
         except Exception as e:  # zenoh raises its own error types
             print(f"pfleet view: cannot open the Zenoh session: {e}", file=sys.stderr)
             return 2

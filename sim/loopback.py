@@ -137,6 +137,7 @@ def make_fleet_keys(m: Mission, run_dir: Path) -> Path:
     issue(keys, "base", "base")
     issue(keys, "tool", "tool")  # pfleet dropout --run-dir
     issue(keys, "doa-sim", "observer")  # --sensor krakensdr|net: it only listens
+    issue(keys, "view", "observer")  # pfleet view --run-dir: it only listens
     return keys
 
 

@@ -57,9 +57,10 @@ def test_garbage_to_the_link_is_counted_and_survived(tmp_path) -> None:
         assert link.wait_state(5.0) is not None
         port = int(link.endpoint.rsplit(":", 1)[1])
         _spray(port, _garbage(1))
-        c = wait_for(lambda: (x := link.counters_snapshot()).get("bad_crc") and x, 3.0)
+        # the spray is read in order, so wait for every kind (not the first one alone)
+        c = wait_for(lambda: (x := link.counters_snapshot()).get("bad_crc")
+                     and x.get("bad_data") and x.get("other_sysid") and x, 5.0)
         assert c, link.counters_snapshot()
-        assert c.get("bad_data", 0) > 0 and c.get("other_sysid", 0) > 0
         assert wait_for(lambda: link.counters_snapshot().get("bad_position"), 2.0)
         s = link.wait_state(3.0)
         assert s is not None and not s.stale

@@ -2,21 +2,23 @@
 
 Thin: parse arguments, load the config, install SIGINT/SIGTERM handlers that set a stop
 event, run :class:`agent.node.AgentNode`. The node closes the vehicle link, the Zenoh
-session and the log within 2 s of the signal. Exit codes: 0 clean stop, 2 bad config,
-1 runtime failure.
+session and the log within 2 s of the signal. Exit codes: 0 clean stop, 2 bad config
+or bad options (the only status systemd does not restart, ``RestartPreventExitStatus=2``),
+1 runtime failure (restarted). A run directory that cannot be written is not a config
+error: the agent runs without a log and says so (log line, Health ``status["log"]``).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
-import threading
 from dataclasses import replace
 from pathlib import Path
 
 from agent.config import ConfigError, load_config
+from protocol.disk import add_disk_args, check_disk_args, log_policy, prune_from_args
+from protocol.shell import EXIT_CONFIG, stop_on_signals
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,19 +38,22 @@ def build_parser() -> argparse.ArgumentParser:
                          "flagged in Health; same as [security] insecure = true)")
     ap.add_argument("--log-level", default="INFO",
                     choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="console log level")
+    add_disk_args(ap)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point (``pfleet agent``)."""
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    check_disk_args(ap, args)
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         cfg = load_config(args.config)
     except ConfigError as e:
         print(f"pfleet agent: {args.config}: {e}", file=sys.stderr)
-        return 2
+        return EXIT_CONFIG
     if args.run_dir is not None:
         cfg = replace(cfg, run_dir=Path(args.run_dir))
     if args.insecure:
@@ -59,21 +64,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from agent.node import AgentNode  # zenoh/pymavlink only when running
 
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        logging.getLogger("pfleet.agent").info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_on_signals()
     from protocol.fleet_security import SecurityError
 
     try:
-        return AgentNode(cfg, stop).run()
+        prune_from_args(cfg.run_dir, args)
+        return AgentNode(cfg, stop, log_policy(args)).run()
     except SecurityError as e:
         print(f"pfleet agent: {e}", file=sys.stderr)
-        return 2
+        return EXIT_CONFIG
     except Exception as e:
         logging.getLogger("pfleet.agent").exception("agent failed: %s", e)
         return 1

@@ -15,7 +15,11 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
   truth); every ``1 / health_rate_hz``: a Health message.
 
 A ``target`` process runs the same loop without a core: state, commands, health.
-Times are Unix nanoseconds from one ``time.time_ns()`` read per event; the core gets
+The loop, the publisher cache, counters, rate limiters, the log and shutdown are the
+process shell's (:class:`protocol.shell.Process`); this module is the agent's mail
+handling and periodic work. Times are nanoseconds of the process timeline
+(:meth:`protocol.clock.Clock.now_ns`, one read per event: wall time at start advanced
+by the monotonic clock, so a system-clock step changes nothing); the core gets
 ``t = ns / 1e9`` and the record gets ``ns``, so replay recomputes the same float.
 """
 
@@ -23,7 +27,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
@@ -48,10 +51,8 @@ from agent.feed import (
 from agent.geo import LocalFrame
 from agent.publish import step_messages
 from agent.security import LOCAL_REFUSED, agent_security, command_id
-from protocol.codec import encode
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
 from protocol.keys import Keys
-from protocol.log import LogWriter
 from protocol.messages import (
     Bearing,
     CommandAck,
@@ -65,50 +66,15 @@ from protocol.messages import (
     VehicleState,
 )
 from protocol.peers import PeerWatch
+from protocol.shell import Process, RateLimiter
 
 log = logging.getLogger("pfleet.agent")
 
-#: Most inbox items handled per loop turn (so a flood cannot starve the step).
-_DRAIN_BATCH = 2000
-#: Rejected payloads: at most one log line per (kind) per this many seconds ...
-_REJECT_LOG_S = 5.0
-#: ... and at most this many ``local/{id}/reject`` records per second.
+#: Rejected payloads: at most one log line per kind per 5 s (the shell's limiter) and
+#: at most this many ``local/{id}/reject`` records per second.
 _REJECT_RECORDS_PER_S = 5
 #: distinct senders counted per link (``link.<sender>.ok|lost``); bounds the Health map
 _LINK_SENDERS_MAX = 64
-
-
-class RateLimiter:
-    """At most one event per key per ``interval`` seconds; counts the suppressed ones."""
-
-    def __init__(self, interval: float) -> None:
-        self.interval = interval
-        self._last: dict[str, float] = {}
-        self.suppressed: dict[str, int] = {}
-
-    def allow(self, key: str, now: float) -> bool:
-        last = self._last.get(key)
-        if last is not None and now - last < self.interval:
-            self.suppressed[key] = self.suppressed.get(key, 0) + 1
-            return False
-        self._last[key] = now
-        return True
-
-
-class Counters:
-    """Plain named counters (main thread only)."""
-
-    def __init__(self) -> None:
-        self._c: dict[str, int] = {}
-
-    def inc(self, name: str, n: int = 1) -> None:
-        self._c[name] = self._c.get(name, 0) + n
-
-    def get(self, name: str) -> int:
-        return self._c.get(name, 0)
-
-    def snapshot(self) -> dict[str, int]:
-        return dict(self._c)
 
 
 def _kind_of(msg: Message) -> str:
@@ -141,57 +107,46 @@ def vehicle_link(cfg: AgentConfig, frame: LocalFrame) -> Any:
     return VehicleLink(m.endpoint, frame, m.sysid, **kwargs)
 
 
-class AgentNode:
+class AgentNode(Process):
     """One vehicle process (agent or target). ``run()`` returns when ``stop`` is set."""
 
-    def __init__(self, cfg: AgentConfig, stop: threading.Event) -> None:
+    def __init__(self, cfg: AgentConfig, stop: threading.Event,
+                 log_policy: dict[str, Any] | None = None) -> None:
+        super().__init__(cfg.vehicle.id, cfg.vehicle.role, stop,
+                         inbox=Inbox(maxlen=10_000, keep_rejected=True), logger=log)
         self.cfg = cfg
         self.id = cfg.vehicle.id
-        self.role = cfg.vehicle.role
-        self.stop = stop
         self.keys = Keys(cfg.prefix)
         self.frame = LocalFrame(cfg.datum.lat, cfg.datum.lon)
         self.security = agent_security(cfg)
         self.bounds = bounds_for(cfg.area)  # the mission's, once one arrives
         self.core: AgentCore | None = AgentCore(cfg) if cfg.is_agent else None
-        self.counters = Counters()
-        self.inbox = Inbox(maxlen=10_000, keep_rejected=True)
-        self.overruns = 0
-        self._reject_log = RateLimiter(_REJECT_LOG_S)
-        self._reject_records: list[float] = []
-        self._pubs: dict[str, Any] = {}
+        self.log_policy = dict(log_policy or {})
+        self._reject_records = RateLimiter(1.0, burst=_REJECT_RECORDS_PER_S)
         self._link_cmds: dict[str, tuple[bool, str]] = {}
         self._link_senders: set[str] = set()
-        self._log: LogWriter | None = None
-        self._mesh: Any = None
         self._vehicle: Any = None
         self._runner: CommandRunner | None = None
         self._sensor: RealSensor | None = None
         self._last_state: Any = None
         self.peers = PeerWatch(self.id, self.keys, lambda name, data, t_ns: self._record(
             local_topic(self.id, name), data, t_ns))
+        self._step_timer: Any = None
+
+    @property
+    def overruns(self) -> int:
+        """Filter steps that started more than one period late."""
+        return self._step_timer.overruns if self._step_timer is not None else 0
 
     # ------------------------------------------------------------------ plumbing
     def _record(self, topic: str, payload: Message | bytes | dict, t_ns: int,
                 arrived_ns: int | None = None) -> None:
         """Log one record at ``t_ns`` (what the core got); a received message also keeps
         its arrival time (Zenoh callback) as the record's publish time."""
-        if self._log is not None:
-            self._log.write(topic, payload, log_time_ns=t_ns, publish_time_ns=arrived_ns)
+        self.record(topic, payload, t_ns, publish_ns=arrived_ns)
 
     def _publish(self, key: str, msg: Message, t_ns: int, command: bool = False) -> None:
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = self._mesh.publisher(key, command=command)
-        data = encode(msg)
-        try:
-            pub.put(data)
-            self.counters.inc(f"sent.{_kind_of(msg)}")
-        except Exception as e:  # a publish failure is counted, never fatal
-            self.counters.inc(f"send_failed.{_kind_of(msg)}")
-            if self._reject_log.allow("publish", t_ns / 1e9):
-                log.warning("publish on %s failed: %s", key, e)
-        self._record(key, data, t_ns)
+        self.publish(key, msg, t_ns, command=command, kind=_kind_of(msg))
 
     def _ack(self, command_id: str, ok: bool, detail: str, t_ns: int, reason: str = "") -> None:
         ack = CommandAck(command_id, self.id, ok, detail[:4000], reason=reason)
@@ -216,20 +171,18 @@ class AgentNode:
     def _reject(self, item: Received, t_ns: int) -> None:
         info = self.keys.parse(item.key)
         kind = info.kind if info is not None else "unknown"
-        now = t_ns / 1e9
-        if self._reject_log.allow(kind, now):
-            n = self._reject_log.suppressed.pop(kind, 0)
-            more = f" (+{n} more since last report)" if n else ""
-            log.warning("rejected %s on %.120s: %.200s%s", kind, item.key, item.error, more)
-        self._reject_records = [x for x in self._reject_records if now - x < 1.0]
-        if len(self._reject_records) < _REJECT_RECORDS_PER_S:
-            self._reject_records.append(now)
+        self.limiter.log(log, f"reject.{kind}", logging.WARNING, "rejected %s on %.120s: %.200s",
+                         kind, item.key, item.error)
+        if self._reject_records.allow("reject"):
             self._record(local_topic(self.id, LOCAL_REJECT), {
                 "key": item.key[:256], "kind": kind, "error": (item.error or "")[:300],
                 "size": len(item.payload)}, t_ns)
 
+    def on_mail(self, item: Received | LivelinessEvent | TransportChange) -> None:
+        self._handle(item)
+
     def _handle(self, item: Received | LivelinessEvent | TransportChange) -> None:
-        t_ns = time.time_ns()
+        t_ns = self.clock.now_ns()
         t = t_ns / 1e9
         self.peers.on_item(item, t_ns)  # real outages: silence, liveliness, transports
         if isinstance(item, TransportChange):
@@ -330,7 +283,10 @@ class AgentNode:
             except Exception:
                 return
             self.counters.inc("commands.ok" if ok else "commands.failed")
-            self._ack(cmd.command_id, ok, detail, time.time_ns())
+            self._ack(cmd.command_id, ok, detail, self.clock.now_ns())
+
+    def on_poll(self) -> None:
+        self._command_results()
 
     # ------------------------------------------------------------------ periodic work
     def _own_state_msg(self, t_ns: int) -> VehicleState | None:
@@ -380,9 +336,9 @@ class AgentNode:
     def _record_step(self, out: StepOutput, t_ns: int) -> None:
         for r in out.rejected:
             self.counters.inc("consensus.rejected")
-            if self._reject_log.allow(f"estimator.{r.filter}", t_ns / 1e9):
-                log.warning("filter %s refused consensus from %s: %s", r.filter, r.sender,
-                            r.reason)
+            self.limiter.log(log, f"estimator.{r.filter}", logging.WARNING,
+                             "filter %s refused consensus from %s: %s", r.filter, r.sender,
+                             r.reason)
         applied = {f.name: list(f.consensus_applied) for f in out.filters if f.consensus_applied}
         for senders in applied.values():
             self.counters.inc("consensus.applied", len(senders))
@@ -394,19 +350,20 @@ class AgentNode:
             "rejected": [[r.filter, r.sender, r.reason] for r in out.rejected],
         }, t_ns)
 
+    def _state(self, t_ns: int) -> None:
+        own = self._own_state_msg(t_ns)
+        if own is not None:
+            self._publish(self.keys.state(self.id), own, t_ns)
+
     def _health(self, t_ns: int) -> None:
-        c = self.counters.snapshot()
-        for k, v in self.inbox.counters().items():
-            c[f"inbox.{k}"] = v
+        c = self.health_counters()
         for k, v in self._vehicle.counters_snapshot().items():
             if isinstance(v, int) and v >= 0:
                 c[f"mavlink.{k}"] = v
-        if self._log is not None:
-            c["log.records"] = self._log.count
         if self.core is not None:
             c["linkemu.queued"] = self.core.links.queued
         st = self._vehicle.state()
-        age = None if st is None else max(0.0, time.monotonic() - st.position_time)
+        age = None if st is None else max(0.0, self.clock.monotonic() - st.position_time)
         filters = {} if self.core is None else self.core.filter_health(t_ns / 1e9)
         sensor = {}
         if self._sensor is not None:
@@ -415,30 +372,26 @@ class AgentNode:
         peer_counters, peers = self.peers.health(t_ns)
         c.update(peer_counters)
         msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters,
-                     sensor=sensor, peers=peers, insecure=self.security.insecure)
+                     sensor=sensor, peers=peers, insecure=self.security.insecure,
+                     status=self.health_status())
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
     def _subscribe(self) -> None:
         k = self.keys
         for key in k.commands_for(self.id):
-            self._mesh.subscribe(key, self.inbox)
+            self.mesh.subscribe(key, self.inbox)
         if self.core is not None:
-            self._mesh.subscribe(k.state(), self.inbox)
-            self._mesh.subscribe(k.particles(), self.inbox)
-            self._mesh.subscribe(k.tiles(), self.inbox)
+            self.mesh.subscribe(k.state(), self.inbox)
+            self.mesh.subscribe(k.particles(), self.inbox)
+            self.mesh.subscribe(k.tiles(), self.inbox)
 
-    def _open(self, stack: ExitStack) -> None:
-        from protocol.mesh import Mesh
-
+    def on_open(self, stack: ExitStack) -> None:
         cfg = self.cfg
-        run_dir = Path(cfg.run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
         meta = {"vehicle": self.id, "role": self.role, "seed": str(cfg.seed),
                 "prefix": cfg.prefix, "config": repr(cfg)[:4000]}
-        self._log = stack.enter_context(LogWriter(run_dir / f"{self.id}.mcap", metadata=meta))
-        self._mesh = stack.enter_context(Mesh(self.security.zenoh_config(zenoh_spec(cfg)),
-                                              self.keys))
+        self.open_log(stack, Path(cfg.run_dir) / f"{self.id}.mcap", meta, **self.log_policy)
+        self.open_mesh(stack, self.security.zenoh_config(zenoh_spec(cfg)), self.keys)
         self._vehicle = vehicle_link(cfg, self.frame)
         self._vehicle.start(wait=False)
         stack.callback(self._vehicle.close)
@@ -448,59 +401,18 @@ class AgentNode:
             self._sensor = RealSensor(cfg.sensor, step_rate_hz=cfg.step_rate_hz)
             stack.callback(self._sensor.close)
         self._subscribe()
-        self._mesh.watch_liveliness(self.keys.liveliness(), self.inbox)
-        self._mesh.watch_transports(self.inbox)
-        self._mesh.declare_token(self.keys.liveliness(self.id, self.role))
+        self.mesh.watch_liveliness(self.keys.liveliness(), self.inbox)
+        self.mesh.watch_transports(self.inbox)
+        self.mesh.declare_token(self.keys.liveliness(self.id, self.role))
+        if self.core is not None:
+            self._step_timer = self.every(1.0 / cfg.step_rate_hz, self._step, "step")
+        self.every(1.0 / cfg.state_rate_hz, self._state, "state")
+        self.every(1.0 / cfg.health_rate_hz, self._health, "health",
+                   first_s=1.0 / cfg.health_rate_hz)
 
-    def run(self) -> int:
-        """Open everything, loop until ``stop`` is set, close everything (in reverse)."""
-        with ExitStack() as stack:
-            self._open(stack)
-            log.info("%s %s up: prefix %s, log %s", self.role, self.id, self.cfg.prefix,
-                     self._log.path if self._log else None)
-            self._loop()
-            log.info("%s %s stopping", self.role, self.id)
-        return 0
+    def on_started(self) -> None:
+        log.info("%s %s up: prefix %s, log %s", self.role, self.id, self.cfg.prefix,
+                 self.log.path if self.log else "NONE (" + str(self.log_status) + ")")
 
-    def _guarded(self, what: str, fn: Any, arg: Any) -> None:
-        """Run one unit of work; an unexpected error is counted and logged, never fatal."""
-        try:
-            fn(arg)
-        except Exception:
-            self.counters.inc(f"errors.{what}")
-            if self._reject_log.allow(f"error.{what}", time.monotonic()):
-                log.exception("unexpected error in %s (counted as errors.%s)", what, what)
-
-    def _loop(self) -> None:
-        cfg = self.cfg
-        step_ns = int(round(1e9 / cfg.step_rate_hz))
-        state_ns = int(round(1e9 / cfg.state_rate_hz))
-        health_ns = int(round(1e9 / cfg.health_rate_hz))
-        now = time.time_ns()
-        next_step, next_state, next_health = now, now, now + health_ns
-        while not self.stop.is_set():
-            for item in self.inbox.drain(_DRAIN_BATCH):
-                self._guarded("handle", self._handle, item)
-            self._command_results()
-            now = time.time_ns()
-            if self.core is not None and now >= next_step:
-                if now - next_step > step_ns:
-                    self.overruns += 1
-                    next_step = now
-                self._guarded("step", self._step, now)
-                next_step += step_ns
-            now = time.time_ns()
-            if now >= next_state:
-                own = self._own_state_msg(now)
-                if own is not None:
-                    self._publish(self.keys.state(self.id), own, now)
-                next_state = max(next_state + state_ns, now)
-            if now >= next_health:
-                self._health(now)
-                next_health = max(next_health + health_ns, now)
-            deadline = min(next_state, next_health)
-            if self.core is not None:
-                deadline = min(deadline, next_step)
-            wait = (deadline - time.time_ns()) / 1e9
-            if wait > 0:
-                self.inbox.wait(min(wait, 0.1))
+    def on_stopping(self) -> None:
+        log.info("%s %s stopping", self.role, self.id)

@@ -7,11 +7,14 @@ never went on the mesh (emulator drops, core inputs/outputs). Channels have
 are byte-for-byte the wire payloads of :func:`protocol.codec.encode`; ``local/...``
 topics may also carry a plain msgpack map of the writer's own layout.
 
-Crash safety: the writer closes the current chunk and flushes it to the OS at least
-every ``flush_interval`` seconds (a background thread does it even when idle), so a
-SIGKILL loses at most that much and leaves a valid prefix. A clean close writes the
-summary and footer (indexed file). :func:`read_log` reads sequentially and stops
-quietly at a truncated tail or missing footer.
+Crash safety: the writer closes the current chunk, flushes it to the OS and fsyncs it
+at least every ``flush_interval`` seconds (a background thread does it even when idle),
+so a SIGKILL or a power cut loses at most that much and leaves a valid prefix. A clean
+close writes the summary and footer (indexed file). :func:`read_log` reads
+sequentially and stops quietly at a truncated tail or missing footer. A full or failing
+disk never raises out of :meth:`LogWriter.write`: it is counted (``lost``, ``errors``)
+and the writer continues in a new segment when the disk accepts writes again; a log
+may be rotated into segments (``a1.mcap``, ``a1.001.mcap``, ...) that the readers follow.
 """
 
 from __future__ import annotations
@@ -60,37 +63,63 @@ class LogRecord:
 
 
 class LogWriter:
-    """Append-only MCAP writer; use as a context manager. Thread-safe.
+    """Append-only MCAP writer; use as a context manager. Thread-safe. Never kills its
+    process over the disk.
 
     ``write(topic, payload, log_time_ns=None)``: ``payload`` is a protocol Message (encoded
     here), the exact ``bytes`` received or sent, or (for ``local/...`` topics) a plain
     dict/list packed as msgpack. ``metadata`` (str -> str) is stored in an MCAP
-    metadata record named ``pfleet``.
+    metadata record named ``pfleet`` (in every segment).
+
+    Disk faults: a failed write, flush or fsync (``ENOSPC``, ``EFBIG`` under
+    ``RLIMIT_FSIZE``, ``EIO``) is counted (``errors``), the records not yet on disk
+    are counted as ``lost`` and the writer goes *failed*: later records are counted as
+    lost, not raised, and every ``retry_s`` it tries to continue in a new segment.
+    ``status`` says what happened (None while all is well). Opening the first file
+    still raises OSError: the caller decides whether to run without a log
+    (:class:`protocol.shell.Process` does, and says so).
+
+    Durability: every ``flush_interval`` s the chunk in progress is written and, with
+    ``fsync`` (the default), fsynced, so a power cut loses at most that window.
+
+    Rotation: with ``rotate_bytes`` and/or ``rotate_s`` the writer closes the current
+    file (complete, indexed) and continues in ``<stem>.001.mcap``, ``<stem>.002.mcap``,
+    ...; :func:`read_log` and :func:`scan_log` given the first file read them all. This
+    also bounds the in-memory MCAP index (one entry per chunk) to one segment.
     """
 
     def __init__(self, path: str | os.PathLike, flush_interval: float = 0.5,
-                 metadata: dict[str, str] | None = None, fsync: bool = False,
-                 chunk_size: int = 256 * 1024) -> None:
+                 metadata: dict[str, str] | None = None, fsync: bool = True,
+                 chunk_size: int = 256 * 1024, rotate_bytes: int | None = None,
+                 rotate_s: float | None = None, retry_s: float = 2.0) -> None:
         if not flush_interval > 0:
             raise ValueError("flush_interval must be > 0")
+        if rotate_bytes is not None and rotate_bytes < 4096:
+            raise ValueError("rotate_bytes must be >= 4096")
+        if rotate_s is not None and not rotate_s > 0:
+            raise ValueError("rotate_s must be > 0")
         self.path = Path(path)
         self.flush_interval = float(flush_interval)
         self._fsync = fsync
+        self._chunk_size = chunk_size
+        self._rotate_bytes = rotate_bytes
+        self._rotate_s = rotate_s
+        self._retry_s = float(retry_s)
+        self._meta = {"schema_version": str(SCHEMA_VERSION),
+                      "created_unix_ns": str(time.time_ns())}
+        self._meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
         self._lock = threading.Lock()
-        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
-        self._writer = Writer(self._file, chunk_size=chunk_size,
-                              compression=CompressionType.NONE)
-        self._writer.start(profile="", library="pfleet protocol.log")
-        meta = {"schema_version": str(SCHEMA_VERSION), "created_unix_ns": str(time.time_ns())}
-        meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
-        self._writer.add_metadata("pfleet", meta)
-        self._channels: dict[str, int] = {}
-        self._seq: dict[int, int] = {}
-        self._dirty = False
         self._closed = False
-        self.count = 0
+        self.count = 0  # records accepted by write()
+        self.lost = 0  # records known not to have reached the disk
+        self.errors = 0  # failed writes / flushes / fsyncs
+        self.segments = 0  # files started
+        self.status: str | None = None
+        self._file: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._next_retry = 0.0
+        self._open_segment(self.path)  # raises OSError: no log at all
         self._stop = threading.Event()
-        self._flush()
         self._thread = threading.Thread(target=self._flusher, name="pfleet-log-flush",
                                         daemon=True)
         self._thread.start()
@@ -101,11 +130,87 @@ class LogWriter:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    # ------------------------------------------------------------------ segments
+    def segment_path(self, index: int) -> Path:
+        """The file of segment ``index`` (0: ``path`` itself)."""
+        return segment_path(self.path, index)
+
+    def _open_segment(self, path: Path) -> None:
+        f: IO[bytes] = open(path, "wb")  # noqa: SIM115 (closed in _close_segment)
+        try:
+            w = Writer(f, chunk_size=self._chunk_size, compression=CompressionType.NONE)
+            w.start(profile="", library="pfleet protocol.log")
+            w.add_metadata("pfleet", {**self._meta, "segment": str(self.segments)})
+            self._file, self._writer = f, w
+            self._channels: dict[str, int] = {}
+            self._seq: dict[int, int] = {}
+            self._dirty = False
+            self._unflushed = 0
+            self._opened = time.monotonic()
+            self._flush()
+        except BaseException:
+            self._file = self._writer = None
+            with contextlib.suppress(OSError):
+                f.close()
+            raise
+        self.segments += 1
+
+    def _close_segment(self, finish: bool) -> None:
+        f, w, self._file, self._writer = self._file, self._writer, None, None
+        if f is None:
+            return
+        try:
+            if finish and w is not None:
+                w.finish()
+                f.flush()
+                if self._fsync:
+                    os.fsync(f.fileno())
+        except OSError as e:
+            self._failed(e)
+        finally:
+            with contextlib.suppress(OSError):
+                f.close()
+
+    def _failed(self, e: OSError) -> None:
+        """The disk refused: count, drop the segment, retry later in a new one."""
+        self.errors += 1
+        self.lost += self._unflushed
+        self._unflushed = 0
+        self.status = f"log write failed ({e.strerror or e}); records lost since"
+        self._next_retry = time.monotonic() + self._retry_s
+        if self._file is not None:
+            self._close_segment(finish=False)
+
+    def _retry(self) -> bool:
+        if self._writer is not None:
+            return True
+        if time.monotonic() < self._next_retry:
+            return False
+        try:
+            self._open_segment(self.segment_path(self.segments))
+        except OSError as e:
+            self.errors += 1
+            self._next_retry = time.monotonic() + self._retry_s
+            self.status = f"log write failed ({e.strerror or e}); records lost since"
+            return False
+        self.status = None
+        return True
+
+    def _maybe_rotate(self) -> None:
+        assert self._file is not None
+        size_due = self._rotate_bytes is not None and self._file.tell() >= self._rotate_bytes
+        time_due = self._rotate_s is not None and \
+            time.monotonic() - self._opened >= self._rotate_s
+        if size_due or time_due:
+            self._close_segment(finish=True)
+            self._next_retry = 0.0
+            self._retry()
+
+    # ------------------------------------------------------------------ writing
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            if not isinstance(topic, str) or not topic or len(topic) > 1024:
-                raise ValueError(f"bad topic {topic!r:.80}")
+            assert self._writer is not None
             cid = self._writer.register_channel(
                 topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=0,
                 metadata={"pfleet.schema_version": str(SCHEMA_VERSION)})
@@ -115,7 +220,11 @@ class LogWriter:
 
     def write(self, topic: str, payload: Message | bytes | bytearray | memoryview | dict | list,
               log_time_ns: int | None = None, publish_time_ns: int | None = None) -> None:
-        """Append one record (``log_time_ns`` defaults to now, publish time to log time)."""
+        """Append one record (``log_time_ns`` defaults to now, publish time to log time).
+
+        Bad arguments raise (TypeError / ValueError); disk errors never do (see class)."""
+        if not isinstance(topic, str) or not topic or len(topic) > 1024:
+            raise ValueError(f"bad topic {topic!r:.80}")
         if isinstance(payload, Message):
             data = encode(payload)
         elif isinstance(payload, (bytes, bytearray, memoryview)):
@@ -129,46 +238,95 @@ class LogWriter:
         with self._lock:
             if self._closed:
                 raise ValueError("write to a closed LogWriter")
-            cid = self._channel(topic)
-            self._writer.add_message(channel_id=cid, log_time=t, data=data, publish_time=pt,
-                                     sequence=self._seq[cid])
+            self.count += 1
+            if not self._retry():
+                self.lost += 1
+                return
+            assert self._writer is not None
+            try:
+                cid = self._channel(topic)
+                self._writer.add_message(channel_id=cid, log_time=t, data=data,
+                                         publish_time=pt, sequence=self._seq[cid])
+            except OSError as e:
+                self._unflushed += 1
+                self._failed(e)
+                return
             self._seq[cid] += 1
             self._dirty = True
-            self.count += 1
+            self._unflushed += 1
 
     def _flush(self) -> None:
+        assert self._writer is not None and self._file is not None
         self._writer.flush()  # closes the chunk in progress and flushes the file object
         if self._fsync:
             os.fsync(self._file.fileno())
         self._dirty = False
+        self._unflushed = 0
+
+    def _flush_safe(self) -> None:
+        if self._writer is None:
+            self._retry()
+            return
+        try:
+            if self._dirty:
+                self._flush()
+            self._maybe_rotate()
+        except OSError as e:
+            self._failed(e)
 
     def flush(self) -> None:
-        """Make everything written so far durable against a process kill."""
+        """Make everything written so far durable (against a kill; with fsync, a power cut)."""
         with self._lock:
             if not self._closed:
-                self._flush()
+                self._flush_safe()
 
     def _flusher(self) -> None:
         while not self._stop.wait(self.flush_interval):
             with self._lock:
                 if self._closed:
                     return
-                if self._dirty:
-                    self._flush()
+                try:
+                    self._flush_safe()
+                except Exception as e:  # the flush thread must never die
+                    self.errors += 1
+                    self.status = f"log flush error: {type(e).__name__}: {e}"
+
+    def counters(self) -> dict[str, int]:
+        """``log.*`` counters for Health."""
+        return {"log.records": self.count, "log.lost": self.lost, "log.errors": self.errors,
+                "log.segments": self.segments}
 
     def close(self) -> None:
-        """Write the summary and footer and close the file (idempotent)."""
+        """Write the summary and footer and close the file (idempotent; never raises
+        over the disk)."""
         self._stop.set()
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            try:
-                self._writer.finish()
-            finally:
-                self._file.close()
+            self._close_segment(finish=True)
         if self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
+
+
+def segment_path(path: str | os.PathLike, index: int) -> Path:
+    """Segment ``index`` of the log whose first file is ``path`` (``a1.mcap``,
+    ``a1.001.mcap``, ``a1.002.mcap``, ...)."""
+    p = Path(path)
+    return p if index == 0 else p.with_name(f"{p.stem}.{index:03d}{p.suffix}")
+
+
+def segments(path: str | os.PathLike) -> list[Path]:
+    """The files of a (possibly rotated) log, first to last; gaps end the list."""
+    out = [Path(path)]
+    i = 1
+    while True:
+        nxt = segment_path(path, i)
+        if not nxt.exists():
+            break
+        out.append(nxt)
+        i += 1
+    return out
 
 
 def _make_record(topic: str, m: McapMessage) -> LogRecord:
@@ -194,23 +352,30 @@ class LogInfo:
 
 
 def _iter(path: str | os.PathLike, status: dict[str, Any]) -> Iterator[tuple[str, McapMessage]]:
-    channels: dict[int, str] = {}
-    with open(path, "rb") as f:
-        reader = StreamReader(f, record_size_limit=_RECORD_LIMIT)
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
-                elif isinstance(rec, McapMessage):
-                    topic = channels.get(rec.channel_id)
-                    if topic is not None:
-                        yield topic, rec
-                elif isinstance(rec, Footer):
-                    status["complete"] = True
-        except (McapError, EOFError, ValueError, OSError, IndexError, KeyError, struct.error,
-                UnicodeDecodeError, OverflowError, MemoryError) as e:
-            status["tail_error"] = True  # truncated/corrupt tail: keep what was read
-            status["error"] = f"{type(e).__name__}: {e}"
+    """Every message of every segment of the log at ``path``; a truncated or corrupt
+    tail ends that segment quietly (the next segment, if any, is still read)."""
+    files = segments(path)
+    footers = 0
+    for seg in files:
+        channels: dict[int, str] = {}
+        with open(seg, "rb") as f:
+            reader = StreamReader(f, record_size_limit=_RECORD_LIMIT)
+            try:
+                for rec in reader.records:
+                    if isinstance(rec, Channel):
+                        channels[rec.id] = rec.topic
+                    elif isinstance(rec, McapMessage):
+                        topic = channels.get(rec.channel_id)
+                        if topic is not None:
+                            yield topic, rec
+                    elif isinstance(rec, Footer):
+                        footers += 1
+            except (McapError, EOFError, ValueError, OSError, IndexError, KeyError,
+                    struct.error, UnicodeDecodeError, OverflowError, MemoryError) as e:
+                status["tail_error"] = True  # truncated/corrupt tail: keep what was read
+                status["error"] = f"{type(e).__name__}: {e}"
+    status["complete"] = footers == len(files)
+    status["segments"] = len(files)
 
 
 def read_log(path: str | os.PathLike, topics: Iterable[str] | None = None,

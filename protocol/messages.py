@@ -395,6 +395,7 @@ class Health(Message):
     sensor: dict = field(default_factory=dict)  # real DoA sensor: kind, link, latency
     peers: dict = field(default_factory=dict)  # peer id -> plain dict (protocol/peers.py)
     insecure: bool = False  # schema v2: running without authentication (bench mode)
+    status: dict = field(default_factory=dict)  # subsystem -> why it is degraded (text)
 
     def __post_init__(self) -> None:
         self._set("process", c.ident("process", self.process))
@@ -412,6 +413,11 @@ class Health(Message):
             self._set(name, d)
         self._set("sensor", c.plain_dict("sensor", self.sensor))
         self._set("insecure", c.boolean("insecure", self.insecure))
+        st = c.plain_dict("status", self.status)
+        if len(st) > 32:
+            raise MessageError("status: at most 32 entries")
+        self._set("status", {c.ident("status key", k): c.text(f"status.{k}", v, 500)
+                             for k, v in st.items()})
 
 
 #: wire type name -> class

@@ -9,6 +9,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from .keys import KeyInfo
@@ -103,7 +104,10 @@ class Inbox:
 
     def __init__(self, maxlen: int = 10_000, keep_rejected: bool = False,
                  max_bytes: int = DEFAULT_MAX_BYTES, command_maxlen: int = 1024,
-                 command_max_bytes: int = DEFAULT_COMMAND_BYTES) -> None:
+                 command_max_bytes: int = DEFAULT_COMMAND_BYTES,
+                 clock: Callable[[], int] = time.time_ns) -> None:
+        #: what stamps ``recv_time_ns`` (a process shell sets its Clock.now_ns here)
+        self.clock = clock
         self._main = _Queue(maxlen, max_bytes)
         self._cmds = _Queue(command_maxlen, command_max_bytes)
         self.keep_rejected = keep_rejected
@@ -145,7 +149,7 @@ class Inbox:
                 kept = payload[:KEEP_REJECTED_BYTES]
                 if len(kept) < len(payload):
                     error = f"{error} [payload of {len(payload)} bytes, kept {len(kept)}]"
-                self._push(Received(key, kept, None, time.time_ns(), error))
+                self._push(Received(key, kept, None, self.clock(), error))
 
     def drain(self, max_items: int | None = None) -> list[Received | LivelinessEvent]:
         """Take everything queued (or at most ``max_items``), oldest first; never blocks."""

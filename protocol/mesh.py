@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -211,7 +210,7 @@ class Mesh:
                 msg = decode(payload, exp)  # type: ignore[arg-type]
                 if check_key:
                     keys.check(key, msg)
-                inbox.accept(f"received.{kind}", Received(key, payload, msg, time.time_ns()))
+                inbox.accept(f"received.{kind}", Received(key, payload, msg, inbox.clock()))
             except MessageError as e:
                 inbox.reject(kind, key, payload, str(e))
             except Exception as e:  # never let anything escape into Zenoh's thread
@@ -237,7 +236,7 @@ class Mesh:
             try:
                 key = str(sample.key_expr)
                 alive = sample.kind == zenoh.SampleKind.PUT
-                inbox.accept("liveliness", LivelinessEvent(key, alive, time.time_ns(),
+                inbox.accept("liveliness", LivelinessEvent(key, alive, inbox.clock(),
                                                            keys.parse(key)))
             except Exception as e:
                 inbox.reject("liveliness", "?", b"", f"{type(e).__name__}: {e}")
@@ -258,7 +257,7 @@ class Mesh:
             try:
                 tr = ev.transport
                 inbox.accept("transport", TransportChange(
-                    str(tr.zid), ev.kind == zenoh.SampleKind.PUT, time.time_ns(),
+                    str(tr.zid), ev.kind == zenoh.SampleKind.PUT, inbox.clock(),
                     str(tr.whatami)))
             except Exception as e:
                 inbox.reject("transport", "?", b"", f"{type(e).__name__}: {e}")

@@ -187,6 +187,8 @@ class Process:
         self.stop = stop if stop is not None else threading.Event()
         self.clock = clock if clock is not None else Clock()
         self.inbox = inbox
+        if inbox is not None:
+            inbox.clock = self.clock.now_ns  # receive times on the process timeline
         self.logger = logger or logging.getLogger(f"pfleet.{role}")
         self.counters = Counters()
         self.limiter = RateLimiter(5.0)  # log lines: one per key per 5 s
@@ -255,9 +257,10 @@ class Process:
                            else t_ns, publish_time_ns=publish_ns)
 
     def publish(self, key: str, msg: Message, t_ns: int | None = None, command: bool = False,
-                kind: str | None = None) -> bytes | None:
+                kind: str | None = None, record_failed: bool = True) -> bytes | None:
         """Encode, put on ``key`` and record; a failed put is counted (``send_failed.*``)
-        and logged rate-limited, never raised. Returns the payload (None if not sent)."""
+        and logged rate-limited, never raised. Returns the payload (None if not sent).
+        ``command``: reliable, blocking publisher (protocol.mesh)."""
         kind = kind or msg.TYPE
         data = encode(msg)
         sent: bytes | None = data
@@ -272,7 +275,8 @@ class Process:
             self.counters.inc(f"send_failed.{kind}")
             self.limiter.log(self.logger, "publish", logging.WARNING,
                              "publish on %s failed: %s", key, e)
-        self.record(key, data, t_ns)
+        if sent is not None or record_failed:
+            self.record(key, data, t_ns)
         return sent
 
     def guarded(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:

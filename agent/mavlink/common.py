@@ -4,8 +4,9 @@
   ``ardupilotmega`` dialect *before* any connection is opened (otherwise pymavlink
   switches dialect objects when it sees its first v2 byte, dropping signing state).
 * :func:`load_signing_key`: a 32-byte MAVLink 2 signing key from a file.
-* :class:`RateLimitedLog` and :class:`Counters`: bad input is counted and logged,
-  at most one line per key per interval.
+* :class:`RateLimitedLog` and :class:`Counters` (the process shell's,
+  :mod:`protocol.shell`): bad input is counted and logged, at most one line per key
+  per interval.
 * :func:`classify_bad_data`: which counter a pymavlink ``BAD_DATA`` belongs to.
 """
 
@@ -14,14 +15,13 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import threading
-import time
-from collections import Counter
 from pathlib import Path
 
 os.environ["MAVLINK20"] = "1"
 
 from pymavlink import mavutil  # noqa: E402
+
+from protocol.shell import Counters, RateLimiter  # noqa: E402  (the shell's, shared)
 
 mavutil.set_dialect("ardupilotmega")
 mavlink = mavutil.mavlink
@@ -77,51 +77,18 @@ def classify_bad_data(reason: str) -> str:
     return "bad_data"
 
 
-class Counters:
-    """Thread-safe named counters."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._c: Counter[str] = Counter()
-
-    def inc(self, name: str, n: int = 1) -> None:
-        """Add ``n`` to ``name``."""
-        with self._lock:
-            self._c[name] += n
-
-    def get(self, name: str) -> int:
-        """Current value of ``name`` (0 if never counted)."""
-        with self._lock:
-            return self._c[name]
-
-    def snapshot(self) -> dict[str, int]:
-        """A copy of all counters."""
-        with self._lock:
-            return dict(self._c)
-
-
 class RateLimitedLog:
-    """Logs at most one line per key every ``interval_s``; says how many were skipped."""
+    """Logs at most one line per key every ``interval_s``; says how many were skipped
+    (:class:`protocol.shell.RateLimiter` bound to a logger)."""
 
     def __init__(self, logger: logging.Logger, interval_s: float = 5.0) -> None:
         self.logger = logger
         self.interval_s = interval_s
-        self._lock = threading.Lock()
-        self._last: dict[str, float] = {}
-        self._skipped: Counter[str] = Counter()
+        self._limiter = RateLimiter(interval_s)
 
     def log(self, key: str, level: int, msg: str, *args: object) -> None:
         """Log ``msg % args`` under ``key`` unless one was logged recently."""
-        now = time.monotonic()
-        with self._lock:
-            last = self._last.get(key)
-            if last is not None and now - last < self.interval_s:
-                self._skipped[key] += 1
-                return
-            skipped = self._skipped.pop(key, 0)
-            self._last[key] = now
-        suffix = f" (+{skipped} similar suppressed)" if skipped else ""
-        self.logger.log(level, msg + suffix, *args)
+        self._limiter.log(self.logger, key, level, msg, *args)
 
 
 def open_connection(endpoint: str, source_system: int, source_component: int,

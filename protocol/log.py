@@ -114,7 +114,7 @@ class LogWriter:
         self.lost = 0  # records known not to have reached the disk
         self.errors = 0  # failed writes / flushes / fsyncs
         self.segments = 0  # files started
-        self.status: str | None = None
+        self._error = ""
         self._file: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._next_retry = 0.0
@@ -146,6 +146,7 @@ class LogWriter:
             self._seq: dict[int, int] = {}
             self._dirty = False
             self._unflushed = 0
+            self._good_offset = 0
             self._opened = time.monotonic()
             self._flush()
         except BaseException:
@@ -172,14 +173,20 @@ class LogWriter:
                 f.close()
 
     def _failed(self, e: OSError) -> None:
-        """The disk refused: count, drop the segment, retry later in a new one."""
+        """The disk refused: count, drop the segment, retry later in a new one.
+
+        Records since the last good flush are lost unless a chunk of them reached the
+        file whole (the writer finalises chunks by size too): those are re-counted from
+        the file, so ``count - lost`` is what a reader finds."""
         self.errors += 1
-        self.lost += self._unflushed
-        self._unflushed = 0
-        self.status = f"log write failed ({e.strerror or e}); records lost since"
-        self._next_retry = time.monotonic() + self._retry_s
+        name = self._file.name if self._file is not None else None
         if self._file is not None:
-            self._close_segment(finish=False)
+            self._close_segment(finish=False)  # (close() may still push buffered bytes)
+        on_disk = _count_from(name, self._good_offset) if self._unflushed and name else 0
+        self.lost += max(0, self._unflushed - on_disk)
+        self._unflushed = 0
+        self._error = e.strerror or str(e)
+        self._next_retry = time.monotonic() + self._retry_s
 
     def _retry(self) -> bool:
         if self._writer is not None:
@@ -191,9 +198,8 @@ class LogWriter:
         except OSError as e:
             self.errors += 1
             self._next_retry = time.monotonic() + self._retry_s
-            self.status = f"log write failed ({e.strerror or e}); records lost since"
+            self._error = e.strerror or str(e)
             return False
-        self.status = None
         return True
 
     def _maybe_rotate(self) -> None:
@@ -262,6 +268,7 @@ class LogWriter:
             os.fsync(self._file.fileno())
         self._dirty = False
         self._unflushed = 0
+        self._good_offset = self._file.tell()
 
     def _flush_safe(self) -> None:
         if self._writer is None:
@@ -289,7 +296,15 @@ class LogWriter:
                     self._flush_safe()
                 except Exception as e:  # the flush thread must never die
                     self.errors += 1
-                    self.status = f"log flush error: {type(e).__name__}: {e}"
+                    self._error = f"{type(e).__name__}: {e}"
+
+    @property
+    def status(self) -> str | None:
+        """Why the log is not recording (None while it is)."""
+        if self._closed or self._writer is not None:
+            return None
+        return (f"log writes failing ({self._error}); {self.lost} records lost so far; "
+                f"retrying every {self._retry_s:g} s")
 
     def counters(self) -> dict[str, int]:
         """``log.*`` counters for Health."""
@@ -307,6 +322,21 @@ class LogWriter:
             self._close_segment(finish=True)
         if self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
+
+
+def _count_from(path: str | os.PathLike, offset: int) -> int:
+    """Messages in the whole records of ``path`` after byte ``offset`` (a record boundary)."""
+    n = 0
+    try:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            reader = StreamReader(f, skip_magic=True, record_size_limit=_RECORD_LIMIT)
+            for rec in reader.records:
+                if isinstance(rec, McapMessage):
+                    n += 1
+    except Exception:  # noqa: BLE001 - a truncated tail ends the count
+        pass
+    return n
 
 
 def segment_path(path: str | os.PathLike, index: int) -> Path:

@@ -1,0 +1,129 @@
+"""The run log against the disk: a full disk (RLIMIT_FSIZE), fsync, rotation, retention."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from protocol.disk import prune_runs
+from protocol.log import LogWriter, read_log, scan_log, segments
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# A child process (RLIMIT_FSIZE is per process): the log fills its 60 kB limit (EFBIG,
+# what a full disk gives as ENOSPC), keeps being written to, then the limit is lifted.
+# (The limit is per file, so a retried segment also gets 60 kB before it fails.)
+_FULL = textwrap.dedent("""
+    import json, resource, signal, sys, time
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    from protocol.log import LogWriter
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    w = LogWriter(sys.argv[1], flush_interval=0.05, chunk_size=4096, retry_s=0.1)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (60_000, hard))
+    statuses = []
+    for i in range(3000):
+        w.write("local/x", {"i": i, "pad": "x" * 50}, log_time_ns=i)
+        if w.status and not statuses:
+            statuses.append(w.status)
+        if i == 2000:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))
+        time.sleep(0.0003)
+    time.sleep(0.2)
+    statuses.append(w.status)
+    w.close()
+    print(json.dumps({"count": w.count, "lost": w.lost, "errors": w.errors,
+                      "segments": w.segments, "status": statuses}))
+""")
+
+
+def test_a_full_disk_never_raises_and_every_record_is_on_disk_or_counted_lost(tmp_path):
+    import json
+
+    path = tmp_path / "a1.mcap"
+    out = subprocess.run([sys.executable, "-c", _FULL, str(path)], cwd=ROOT, check=True,
+                         capture_output=True, text=True, timeout=60)
+    r = json.loads(out.stdout)
+    ids = [rec.data["i"] for rec in read_log(path)]
+    assert r["count"] == 3000 and r["errors"] >= 1 and r["lost"] > 0
+    # exact accounting: what a reader finds is what was written minus what was counted lost
+    assert len(ids) == r["count"] - r["lost"]
+    assert ids == sorted(ids) and len(set(ids)) == len(ids)
+    # the writer resumed in a new segment once the disk accepted writes again
+    assert r["segments"] >= 2 and len(segments(path)) == r["segments"]
+    assert ids[-1] == 2999
+    assert r["status"][0] and "failing" in r["status"][0] and r["status"][1] is None
+
+
+def test_fsync_with_every_flush_unless_turned_off(tmp_path, monkeypatch):
+    calls = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append(fd), real(fd)))
+    with LogWriter(tmp_path / "a.mcap", flush_interval=10) as w:
+        w.write("local/x", {"i": 1})
+        n0 = len(calls)
+        w.flush()
+        assert len(calls) == n0 + 1
+    calls.clear()
+    with LogWriter(tmp_path / "b.mcap", flush_interval=10, fsync=False) as w:
+        w.write("local/x", {"i": 1})
+        w.flush()
+    assert calls == []
+
+
+def test_rotation_by_size_and_by_time_and_the_readers_follow(tmp_path):
+    path = tmp_path / "a1.mcap"
+    with LogWriter(path, flush_interval=0.05, rotate_bytes=8192) as w:
+        for i in range(2000):
+            w.write("local/x", {"i": i, "pad": "y" * 40}, log_time_ns=i)
+            if i % 100 == 0:
+                w.flush()
+    files = segments(path)
+    assert len(files) >= 5 and all(f.stat().st_size < 8192 * 3 for f in files)
+    assert [r.data["i"] for r in read_log(path)] == list(range(2000))
+    info = scan_log(path)
+    assert info.complete and info.count == 2000  # every segment closed with its footer
+    path2 = tmp_path / "b.mcap"
+    with LogWriter(path2, flush_interval=0.05, rotate_s=0.2) as w:
+        for i in range(10):
+            w.write("local/x", {"i": i})
+            time.sleep(0.1)
+    assert len(segments(path2)) >= 3
+    assert [r.data["i"] for r in read_log(path2)] == list(range(10))
+
+
+def _run(root: Path, name: str, size: int, age: float) -> Path:
+    d = root / name
+    d.mkdir()
+    (d / "a1.mcap").write_bytes(b"x" * size)
+    os.utime(d, (age, age))
+    return d
+
+
+def test_retention_keeps_the_newest_runs_of_this_process_within_budget(tmp_path):
+    t = time.time()
+    old = [_run(tmp_path, f"2026120{i}T000000Z-a1", 1000, t - 100 + i) for i in range(5)]
+    other = _run(tmp_path, "20261201T000000Z-a2", 1000, t - 200)
+    cur = tmp_path / "20261215T000000Z-a1"
+    cur.mkdir()
+    deleted = prune_runs(cur, keep=3)
+    assert deleted == old[:3] and cur.exists() and other.exists()
+    assert all(d.exists() for d in old[3:])
+    # byte budget: 2 x 1000 B left + the current run; 1,500 B leaves only the newest one
+    assert prune_runs(cur, max_bytes=1500) == [old[3]]
+    assert old[4].exists() and other.exists()
+    # a directory without a '<start>-<id>' name prunes nothing
+    assert prune_runs(tmp_path / "latest", keep=1) == []
+
+
+@pytest.mark.parametrize("bad", [["--keep-runs", "0"]])
+def test_bad_disk_options_exit_2(tmp_path, bad):
+    p = subprocess.run([sys.executable, "-m", "pfleet_cli", "agent", "--config",
+                        str(tmp_path / "x.toml"), *bad], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and bad[0] in p.stderr

@@ -93,6 +93,12 @@ class CommandRunner:
         self._todo.put(cmd)
         return None
 
+    def forget_done(self) -> None:
+        """Forget finished commands, so a re-send of one runs it again (after the
+        lost-link action replaced it on the autopilot, agent/lostlink.py)."""
+        with self._lock:
+            self._done.clear()
+
     def _work(self) -> None:
         while True:
             cmd = self._todo.get()

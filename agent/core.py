@@ -204,6 +204,9 @@ class AgentCore:
         self._bearings: list[AppliedBearing] = []
         self._forced = False
         self._offered: dict[str, float] = {}  # sender -> last consensus offer (any fate)
+        self._pose_stale = False
+        #: bearings discarded because the own pose was stale (``set_pose_stale``)
+        self.bearings_unused = 0
         self._t0: float | None = None
         self._index = 0
 
@@ -302,6 +305,11 @@ class AgentCore:
         links = None if links is None else list(links)
         return self.links.clear(None if links is None or "*" in links else links)
 
+    def set_pose_stale(self, stale: bool) -> None:
+        """The autopilot link went stale (True) or is fresh again: while stale, bearings
+        are not used (they would be made global with a stale pose); filters predict."""
+        self._pose_stale = bool(stale)
+
     def set_dropout(self, active: bool) -> None:
         """Force dropout mode on every filter (spreading scale 1) until called with False."""
         self._forced = bool(active)
@@ -343,6 +351,9 @@ class AgentCore:
             if r is not None:
                 self._bearings.append(self._applied(t, r.bearing, r.sigma, r.relative, True))
         bearings, self._bearings = tuple(self._bearings), []
+        if self._pose_stale and bearings:
+            self.bearings_unused += len(bearings)
+            bearings = ()
         outputs, rejected = [], []
         for name, slot in self._slots.items():
             reason = self._dropout(slot, t)

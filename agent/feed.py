@@ -22,6 +22,9 @@ topic                                  message             core call
                                                            time, with the pose aligned to
                                                            it; ``relative`` if set)
 ``local/{self}/dropout``               {"active": bool}    ``set_dropout(active)``
+``local/{self}/pose``                  {"stale": bool}     ``set_pose_stale(stale)`` (when
+                                                           the autopilot link goes stale
+                                                           or fresh, agent/lostlink.py)
 ``local/{self}/step``                  {"t_ns": ns}        ``step(t)``
 =====================================  ==================  ================================
 
@@ -52,6 +55,7 @@ LOCAL_STEP = "step"
 LOCAL_OWN_STATE = "own_state"
 LOCAL_BEARING = "bearing"
 LOCAL_DROPOUT = "dropout"
+LOCAL_POSE = "pose"
 #: Outputs recorded only locally.
 LOCAL_DROP = "drop"  # {"sender", "filter", "reason", "kind"}: a consensus message the core refused
 LOCAL_REJECT = "reject"  # {"key", "kind", "error", "size"}: a payload that failed validation
@@ -126,5 +130,8 @@ def feed_local(core: AgentCore, name: str, value: Any, t: float) -> Any:
         return core.on_bearing(value.time, value.bearing, value.sigma, pos=pos)
     if name == LOCAL_DROPOUT:
         core.set_dropout(bool(value["active"]))
+        return None
+    if name == LOCAL_POSE:
+        core.set_pose_stale(bool(value["stale"]))
         return None
     return None

@@ -42,6 +42,7 @@ from agent.feed import (
     LOCAL_BEARING,
     LOCAL_DROP,
     LOCAL_OWN_STATE,
+    LOCAL_POSE,
     LOCAL_REJECT,
     LOCAL_STEP,
     LOCAL_STEP_OUT,
@@ -49,6 +50,7 @@ from agent.feed import (
     local_topic,
 )
 from agent.geo import LocalFrame
+from agent.lostlink import LostLinkWatch, policy_from
 from agent.publish import step_messages
 from agent.security import LOCAL_REFUSED, agent_security, command_id
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
@@ -75,6 +77,8 @@ log = logging.getLogger("pfleet.agent")
 _REJECT_RECORDS_PER_S = 5
 #: distinct senders counted per link (``link.<sender>.ok|lost``); bounds the Health map
 _LINK_SENDERS_MAX = 64
+#: command id prefix of the vehicle's own lost-link action (agent/lostlink.py)
+_LOST_LINK_ID = "lostlink."
 
 
 def _kind_of(msg: Message) -> str:
@@ -132,6 +136,8 @@ class AgentNode(Process):
         self.peers = PeerWatch(self.id, self.keys, lambda name, data, t_ns: self._record(
             local_topic(self.id, name), data, t_ns))
         self._step_timer: Any = None
+        self._lost = LostLinkWatch(self.clock.monotonic())
+        self._pose_stale = False
 
     @property
     def overruns(self) -> int:
@@ -200,6 +206,9 @@ class AgentNode(Process):
                 return
             if self._refused(item, msg, t_ns):
                 return
+        self._lost.heard(self.clock.monotonic())  # a valid message from another process
+        if isinstance(msg, Health):
+            return  # peers' health: liveness only (agent/lostlink.py)
         if isinstance(msg, VehicleCommand):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self._vehicle_command(msg, t_ns)
@@ -208,6 +217,7 @@ class AgentNode(Process):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self.counters.inc("commands.mission")
             self.bounds = bounds_for(self.cfg.area, msg.document)
+            self._lost.policy = policy_from(msg.document)
             self._ack(msg.mission_id, True, f"mission {msg.mission_id} v{msg.version} noted",
                       t_ns)
             return
@@ -283,6 +293,8 @@ class AgentNode(Process):
             except Exception:
                 return
             self.counters.inc("commands.ok" if ok else "commands.failed")
+            if cmd.command_id.startswith(_LOST_LINK_ID):
+                continue  # our own lost-link action: nobody to acknowledge to
             self._ack(cmd.command_id, ok, detail, self.clock.now_ns())
 
     def on_poll(self) -> None:
@@ -300,10 +312,38 @@ class AgentNode(Process):
             mode=str(st.mode)[:32], armed=bool(st.armed),
         )
 
+    def _lost_link(self, t_ns: int) -> None:
+        """Once per silence of the base station and every peer: the mission's action."""
+        action = self._lost.check(self.clock.monotonic())
+        if action is None:
+            return
+        self.counters.inc("lost_link.events")
+        self._record(local_topic(self.id, "lost_link"), {
+            "action": action, "after_s": self._lost.policy.after_s}, t_ns)
+        log.warning("%s %s: nobody heard for %.0f s: %s", self.role, self.id,
+                    self._lost.policy.after_s, action)
+        if action == "station_keep" and self._runner is not None:
+            self._runner.forget_done()  # the base station's re-send resumes the plan
+            self._runner.submit(VehicleCommand(f"{_LOST_LINK_ID}{self._lost.events}", self.id,
+                                               "station_keep", {}))
+
+    def _set_pose_stale(self, stale: bool, t_ns: int) -> None:
+        """The autopilot link went stale or fresh: recorded (a core input) and applied."""
+        if stale == self._pose_stale or self.core is None:
+            return
+        self._pose_stale = stale
+        self.counters.inc("autopilot.stale_events" if stale else "autopilot.fresh_events")
+        self._record(local_topic(self.id, LOCAL_POSE), {"stale": stale}, t_ns)
+        self.core.set_pose_stale(stale)
+        if stale:
+            log.warning("%s %s: autopilot link stale: bearings not used, filters predict",
+                        self.role, self.id)
+
     def _step(self, t_ns: int) -> None:
         assert self.core is not None
         t = t_ns / 1e9
         own = self._own_state_msg(t_ns)
+        self._set_pose_stale(own is not None and own.stale, t_ns)
         if own is not None and not own.stale:
             self._record(local_topic(self.id, LOCAL_OWN_STATE), own, t_ns)
             self.core.on_own_state(t, np.array([own.east, own.north]), own.heading)
@@ -362,6 +402,7 @@ class AgentNode(Process):
                 c[f"mavlink.{k}"] = v
         if self.core is not None:
             c["linkemu.queued"] = self.core.links.queued
+            c["bearings.unused_stale_pose"] = self.core.bearings_unused
         st = self._vehicle.state()
         age = None if st is None else max(0.0, self.clock.monotonic() - st.position_time)
         filters = {} if self.core is None else self.core.filter_health(t_ns / 1e9)
@@ -377,10 +418,20 @@ class AgentNode(Process):
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
+    def health_status(self) -> dict[str, str]:
+        out = super().health_status()
+        lost = self._lost.status(self.clock.monotonic())
+        if lost:
+            out["links"] = lost
+        if self._pose_stale:
+            out["autopilot"] = "autopilot link stale: bearings not used, filters only predict"
+        return out
+
     def _subscribe(self) -> None:
         k = self.keys
         for key in k.commands_for(self.id):
             self.mesh.subscribe(key, self.inbox)
+        self.mesh.subscribe(k.health(), self.inbox)  # liveness of base and peers
         if self.core is not None:
             self.mesh.subscribe(k.state(), self.inbox)
             self.mesh.subscribe(k.particles(), self.inbox)
@@ -409,6 +460,7 @@ class AgentNode(Process):
         self.every(1.0 / cfg.state_rate_hz, self._state, "state")
         self.every(1.0 / cfg.health_rate_hz, self._health, "health",
                    first_s=1.0 / cfg.health_rate_hz)
+        self.every(1.0, self._lost_link, "lost_link", first_s=1.0)
 
     def on_started(self) -> None:
         log.info("%s %s up: prefix %s, log %s", self.role, self.id, self.cfg.prefix,

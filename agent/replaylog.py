@@ -7,7 +7,7 @@ extra link specs, e.g. an injected dropout) and yields each step's output. With 
 injection the outputs equal the recorded ones bit for bit (``tests/test_agent_live``).
 
 Only records of this vehicle's inputs are fed: ``local/{id}/{own_state,bearing,
-dropout,step}``, other vehicles' ``state`` and gossip, and link commands addressed to
+dropout,pose,step}``, other vehicles' ``state`` and gossip, and link commands addressed to
 this vehicle or ``all``. The agent's own publications and ``local/{id}/drop`` etc. are
 outputs and are skipped.
 """
@@ -24,6 +24,7 @@ from agent.feed import (
     LOCAL_BEARING,
     LOCAL_DROPOUT,
     LOCAL_OWN_STATE,
+    LOCAL_POSE,
     LOCAL_STEP,
     feed,
     feed_local,
@@ -32,7 +33,7 @@ from agent.linkemu import LinkSpec
 from protocol.keys import Keys
 from protocol.log import LogRecord, read_log
 
-_LOCAL_INPUTS = (LOCAL_OWN_STATE, LOCAL_BEARING, LOCAL_DROPOUT, LOCAL_STEP)
+_LOCAL_INPUTS = (LOCAL_OWN_STATE, LOCAL_BEARING, LOCAL_DROPOUT, LOCAL_POSE, LOCAL_STEP)
 _MESH_INPUTS = ("state", "particles", "tiles", "cmd/link")
 
 

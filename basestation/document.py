@@ -47,6 +47,7 @@ def to_document(m: Mission) -> dict[str, Any]:
         "area": {"xmin": m.area.xmin, "ymin": m.area.ymin, "xmax": m.area.xmax,
                  "ymax": m.area.ymax},
         "mesh": {"prefix": m.prefix},
+        "lost_link": {"after_s": m.lost_link[0], "action": m.lost_link[1]},
         "agents": {
             "step_hz": a.step_hz, "gossip_hz": a.gossip_hz, "subset_size": a.subset_size,
             "sigma_deg": a.sigma_deg, "bearing_hz": a.bearing_hz, "state_hz": a.state_hz,

@@ -119,6 +119,8 @@ class Mission:
     agent: AgentParams
     dropouts: tuple[LinkSpec, ...] = ()  # protocol.linkspec; start and duration always set
     prefix: str = "pfleet"
+    #: ``[lost_link]``: what a vehicle does when it hears nobody for after_s (agent/lostlink.py)
+    lost_link: tuple[float, str] = (30.0, "station_keep")
 
     @property
     def frame(self) -> LocalFrame:
@@ -269,7 +271,8 @@ def parse(text: str, *, source: str = "<mission>") -> Mission:
 def from_dict(data: dict[str, Any]) -> Mission:
     """Validate an already-decoded TOML document."""
     root = _At(data, "")
-    root.unknown({"mission", "datum", "area", "vehicles", "agents", "dropout", "mesh"})
+    root.unknown({"mission", "datum", "area", "vehicles", "agents", "dropout", "mesh",
+                  "lost_link"})
 
     meta = root.get("mission") or _At({}, "mission")
     meta.unknown({"name", "description", "duration"})
@@ -314,7 +317,20 @@ def from_dict(data: dict[str, Any]) -> Mission:
         agent=agent,
         dropouts=dropouts,
         prefix=prefix,
+        lost_link=_lost_link(root.get("lost_link")),
     )
+
+
+def _lost_link(t: _At | None) -> tuple[float, str]:
+    """``[lost_link] after_s = 30.0, action = "station_keep" | "continue"``."""
+    if t is None:
+        return (30.0, "station_keep")
+    t.unknown({"after_s", "action"})
+    after = _opt_num(t, "after_s", 30.0, lo=0.0, lo_open=True)
+    action = t.get("action").string() if t.get("action") is not None else "station_keep"
+    if action not in ("station_keep", "continue"):
+        raise t.get("action").fail(f"expected station_keep or continue, got {action!r}")
+    return (after, action)
 
 
 def _area(t: _At) -> Area:

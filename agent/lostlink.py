@@ -1,0 +1,92 @@
+"""What a vehicle does when it hears nobody, and when its own autopilot goes quiet (pure).
+
+**Lost link** (the base station and every peer silent): every process publishes Health
+at 1 Hz, so "silent" means no message from any *other* fleet process (base station,
+agents, target: health, state, gossip, commands) for ``after_s`` seconds of the
+monotonic clock. Then, once per silence, the vehicle takes the mission's
+``lost_link.action``:
+
+* ``station_keep`` (default, as ArduPilot's GCS failsafe holds): hold where it is
+  (a LOITER at its current position, run like a ``station_keep`` vehicle command);
+* ``continue``: keep executing the last command (only recorded and reported).
+
+When anyone is heard again the vehicle keeps holding: it forgets which commands it
+already executed, so the base station's re-send of the current command (on the
+vehicle's liveliness token reappearing, :mod:`basestation.tracker`) resumes the plan.
+Mission TOML::
+
+    [lost_link]
+    after_s = 30.0          # > 0
+    action = "station_keep" # or "continue"
+
+**Stale autopilot**: while the vehicle link reports its position stale
+(``mavlink.stale_after_s``), bearings are not used (neither a driver's nor the
+simulated sensor's: they would be made global with a stale heading and position);
+the filters only predict (and still take consensus). Counted, and said in Health.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+ACTIONS = ("station_keep", "continue")
+DEFAULT_AFTER_S = 30.0
+
+
+@dataclass(frozen=True)
+class LostLinkPolicy:
+    """The mission's ``[lost_link]``."""
+
+    after_s: float = DEFAULT_AFTER_S
+    action: str = "station_keep"
+
+
+def policy_from(doc: Any) -> LostLinkPolicy:
+    """The policy of a mission document's ``lost_link`` table (defaults where absent or
+    invalid: the document is untrusted input)."""
+    t = doc.get("lost_link") if isinstance(doc, dict) else None
+    if not isinstance(t, dict):
+        return LostLinkPolicy()
+    after = t.get("after_s", DEFAULT_AFTER_S)
+    ok = isinstance(after, (int, float)) and not isinstance(after, bool) and \
+        math.isfinite(after) and after > 0
+    action = t.get("action", "station_keep")
+    return LostLinkPolicy(float(after) if ok else DEFAULT_AFTER_S,
+                          action if action in ACTIONS else "station_keep")
+
+
+class LostLinkWatch:
+    """Silence detector: :meth:`heard` on every message from another process,
+    :meth:`check` every tick; it returns the action once when a silence begins."""
+
+    def __init__(self, now: float, policy: LostLinkPolicy | None = None) -> None:
+        self.policy = policy or LostLinkPolicy()
+        self.last_heard = now
+        self.silent = False
+        self.events = 0  # silences that triggered the action
+
+    def heard(self, now: float) -> None:
+        self.last_heard = now
+        self.silent = False
+
+    def silence(self, now: float) -> float:
+        """Seconds since anyone was heard."""
+        return max(0.0, now - self.last_heard)
+
+    def check(self, now: float) -> str | None:
+        """The action to take now (once per silence), else None."""
+        if self.silent or self.silence(now) < self.policy.after_s:
+            return None
+        self.silent = True
+        self.events += 1
+        return self.policy.action
+
+    def status(self, now: float) -> str | None:
+        """A Health status line while silent."""
+        if not self.silent:
+            return None
+        what = "holding position" if self.policy.action == "station_keep" else \
+            "continuing the last command"
+        return f"base station and all peers silent {self.silence(now):.0f} s: {what}"

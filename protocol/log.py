@@ -85,13 +85,16 @@ class LogWriter:
     Rotation: with ``rotate_bytes`` and/or ``rotate_s`` the writer closes the current
     file (complete, indexed) and continues in ``<stem>.001.mcap``, ``<stem>.002.mcap``,
     ...; :func:`read_log` and :func:`scan_log` given the first file read them all. This
-    also bounds the in-memory MCAP index (one entry per chunk) to one segment.
+    also bounds the in-memory MCAP index (one entry per chunk) to one segment. With
+    ``append`` an existing log is never overwritten: the writer starts in the next
+    free segment (a restarted process's log continues where the last one ended).
     """
 
     def __init__(self, path: str | os.PathLike, flush_interval: float = 0.5,
                  metadata: dict[str, str] | None = None, fsync: bool = True,
                  chunk_size: int = 256 * 1024, rotate_bytes: int | None = None,
-                 rotate_s: float | None = None, retry_s: float = 2.0) -> None:
+                 rotate_s: float | None = None, retry_s: float = 2.0,
+                 append: bool = False) -> None:
         if not flush_interval > 0:
             raise ValueError("flush_interval must be > 0")
         if rotate_bytes is not None and rotate_bytes < 4096:
@@ -114,11 +117,15 @@ class LogWriter:
         self.lost = 0  # records known not to have reached the disk
         self.errors = 0  # failed writes / flushes / fsyncs
         self.segments = 0  # files started
+        self._first = 0  # index of this writer's first segment
+        if append:  # a restarted process continues its log in the next free segment
+            while segment_path(self.path, self._first).exists():
+                self._first += 1
         self._error = ""
         self._file: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._next_retry = 0.0
-        self._open_segment(self.path)  # raises OSError: no log at all
+        self._open_segment(self.segment_path(self._first))  # OSError: no log at all
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._flusher, name="pfleet-log-flush",
                                         daemon=True)
@@ -194,7 +201,7 @@ class LogWriter:
         if time.monotonic() < self._next_retry:
             return False
         try:
-            self._open_segment(self.segment_path(self.segments))
+            self._open_segment(self.segment_path(self._first + self.segments))
         except OSError as e:
             self.errors += 1
             self._next_retry = time.monotonic() + self._retry_s

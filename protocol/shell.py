@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import signal
 import threading
 from collections import OrderedDict
@@ -49,6 +50,8 @@ from .messages import Message
 #: exit status of a configuration error: systemd does not restart it
 #: (``RestartPreventExitStatus=2`` in deploy/systemd); every other failure is 1.
 EXIT_CONFIG = 2
+#: environment variable: "1" = continue an existing run log in a new segment
+APPEND_ENV = "PFLEET_LOG_APPEND"
 
 
 class Counters:
@@ -198,6 +201,7 @@ class Process:
         self.log_status: str | None = None
         self._pubs: dict[str, Any] = {}
         self._timers: list[Timer] = []
+        self._log_failing = False
 
     # ------------------------------------------------------------------ hooks
     def on_open(self, stack: ExitStack) -> None:
@@ -240,6 +244,9 @@ class Process:
         path = Path(path)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
+            # under a supervisor (pfleet loopback) a restart continues the log in its
+            # next segment instead of overwriting it
+            policy.setdefault("append", os.environ.get(APPEND_ENV) == "1")
             self.log = stack.enter_context(LogWriter(path, metadata=metadata, **policy))
         except OSError as e:
             self.log = None
@@ -334,6 +341,17 @@ class Process:
                                 "timeline; scheduling is monotonic and time stamps keep the "
                                 "timeline", self.role, self.name, self.clock.step_ns / 1e9)
 
+    def _check_log(self) -> None:
+        failing = self.log is not None and self.log.status is not None
+        if failing != self._log_failing:
+            self._log_failing = failing
+            if failing:
+                self.logger.error("%s %s: %s; tracking goes on", self.role, self.name,
+                                  self.log.status)
+            else:
+                self.logger.warning("%s %s: log writes work again (%d records lost)",
+                                    self.role, self.name, self.log.lost)
+
     def _loop(self) -> None:
         clock = self.clock
         end = None if self.duration is None else clock.mono_ns() + int(self.duration * 1e9)
@@ -352,6 +370,7 @@ class Process:
                     self.guarded(t.name, t.fn, clock.now_ns())
                     t.advance(mono)
             self._check_clock()
+            self._check_log()
             nxt = min((t.next_ns for t in self._timers if t.enabled), default=None)
             wait = self.idle_wait_s if nxt is None else \
                 min(self.idle_wait_s, (nxt - clock.mono_ns()) / 1e9)

@@ -49,7 +49,9 @@ from basestation.summary import summarize, table
 from basestation.web.hook import add_web_args, parse_web
 from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
+from sim.faults import Fault, FaultInjector, assess, fault_table, parse_faults
 from sim.missions import agent_config as mission_agent_config
+from sim.supervise import RestartPolicy
 
 GRACE_S = 3.0  # SIGTERM -> SIGKILL (for up to 12 processes; 0.25 s more per process beyond)
 STARTUP_S = 1.0  # vehicle sims first, then the vehicle processes, then the base station
@@ -66,6 +68,12 @@ class Proc:
     kind: str  # "vehicle-sim" | "agent" | "target" | "doa-sim" | "base"
     popen: subprocess.Popen | None = None
     tty: bool = False  # inherits the terminal (the base station's live view)
+    policy: RestartPolicy = field(default_factory=RestartPolicy)
+    started: float = 0.0  # monotonic
+    restart_at: float | None = None  # monotonic; a restart is scheduled
+    restarts: int = 0
+    exits: list[int] = field(default_factory=list)
+    gave_up: str | None = None
 
 
 @dataclass
@@ -232,14 +240,24 @@ def _pdeathsig() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+def _child_env(p: Proc) -> dict[str, str]:
+    """Each child's own clock control file (``--faults clock``) and, as a restarted
+    process must not overwrite its log, log segments appended (protocol.shell)."""
+    run_dir = p.log.parent.parent
+    return {**os.environ, "PFLEET_CLOCK_CONTROL": str(FaultInjector.clock_file(run_dir, p.name)),
+            "PFLEET_LOG_APPEND": "1"}
+
+
 def start(p: Proc) -> None:
-    """Start one child in its own process group, output to its log (or the terminal)."""
-    out: Any = open(p.log, "wb")  # noqa: SIM115 (the child owns it; closed below)
+    """Start one child in its own process group, output to its log (or the terminal;
+    a restart appends to the log)."""
+    out: Any = open(p.log, "ab" if p.popen is not None else "wb")  # noqa: SIM115 (closed below)
     try:
         stdout = None if p.tty else out
         p.popen = subprocess.Popen(p.argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=out,
-                                   preexec_fn=_pdeathsig, close_fds=True,
+                                   preexec_fn=_pdeathsig, close_fds=True, env=_child_env(p),
                                    cwd=Path(__file__).resolve().parents[1])
+        p.started = time.monotonic()
     finally:
         out.close()
 
@@ -288,8 +306,53 @@ def stop_all(procs: list[Proc], grace: float = GRACE_S) -> list[str]:
     return killed
 
 
-def supervise(fleet: Fleet, duration: float, stop: threading.Event) -> tuple[str, list[Proc]]:
-    """Start in order, then wait for the end, a stop request or a child exiting."""
+def _restart_now(fleet: Fleet, name: str) -> None:
+    """Stop ``name`` (SIGTERM, then SIGKILL) and start it again (``--faults restart-base``)."""
+    p = next(x for x in fleet.procs if x.name == name)
+    stop_all([p])
+    start(p)
+    p.restarts += 1
+    _write_json(fleet.run_dir / "fleet.json", _fleet_json(fleet))
+
+
+def _reap(fleet: Fleet, now: float) -> list[Proc]:
+    """Restart policy for every child that exited; returns those given up on now."""
+    lost = []
+    for p in fleet.procs:
+        if p.popen is None or p.gave_up or p.restart_at is not None:
+            continue
+        rc = p.popen.poll()
+        if rc is None:
+            continue
+        p.exits.append(rc)
+        delay = p.policy.on_exit(rc, now, p.started)
+        if delay is None:
+            p.gave_up = p.policy.gave_up or f"exited with code {rc}: not restarted"
+            if rc != 0:
+                lost.append(p)
+            print(f"pfleet loopback: {describe_exit(p).split(';')[0]}; {p.gave_up}",
+                  file=sys.stderr, flush=True)
+            continue
+        print(f"pfleet loopback: {describe_exit(p).split(';')[0]}; restarting in {delay:g} s",
+              file=sys.stderr, flush=True)
+        p.restart_at = now + delay
+    for p in fleet.procs:
+        if p.restart_at is not None and now >= p.restart_at:
+            p.restart_at = None
+            start(p)
+            p.restarts += 1
+            _write_json(fleet.run_dir / "fleet.json", _fleet_json(fleet))
+    return lost
+
+
+def supervise(fleet: Fleet, duration: float, stop: threading.Event, restart: str = "no",
+              faults: tuple[Fault, ...] = (), injector: FaultInjector | None = None,
+              ) -> tuple[str, list[Proc]]:
+    """Start in order, then wait for the end, a stop request or a child exiting.
+
+    ``restart="no"``: a child exiting ends the run ("crashed"). ``"on-failure"``: it is
+    restarted with backoff (sim/supervise.py); one given up on (crash loop, exit 2) is
+    reported and the rest run on ("degraded"). ``injector`` fires the ``--faults``."""
     order = ["vehicle-sim", "agent", "target", "doa-sim", "base"]
     for kind in order:
         procs = [x for x in fleet.procs if x.kind == kind]
@@ -302,15 +365,36 @@ def supervise(fleet: Fleet, duration: float, stop: threading.Event) -> tuple[str
         _write_json(fleet.run_dir / "fleet.json", _fleet_json(fleet))
         if stop.is_set():
             return "interrupted", []
-    t_end = time.time() + duration
-    while not stop.is_set():
-        dead = [p for p in fleet.procs if p.popen is not None and p.popen.poll() is not None]
-        if dead:
-            return "crashed", dead
-        if time.time() >= t_end:
-            return "done", []
-        stop.wait(0.2)
-    return "interrupted", []
+    t_start = time.monotonic()
+    t_end = t_start + duration
+    given_up: list[Proc] = []
+    try:
+        while not stop.is_set():
+            now = time.monotonic()
+            if restart == "no":
+                dead = [p for p in fleet.procs
+                        if p.popen is not None and p.popen.poll() is not None]
+                if dead:
+                    return "crashed", dead
+            else:
+                given_up += _reap(fleet, now)
+            if injector is not None:
+                injector.tick(now - t_start, time.time())
+            if now >= t_end:
+                return ("degraded" if given_up else "done"), given_up
+            stop.wait(0.1 if injector is not None else 0.2)
+    finally:
+        if injector is not None:
+            injector.finish()
+    return "interrupted", given_up
+
+
+def _pid(fleet: Fleet, name: str) -> int | None:
+    """The current pid (= process group) of child ``name``, None if not running."""
+    for p in fleet.procs:
+        if p.name == name and p.popen is not None and p.popen.poll() is None:
+            return p.popen.pid
+    return None
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
@@ -363,6 +447,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "(default: a throwaway fleet CA in RUN_DIR/keys, mutual TLS, signed "
                         "commands; docs/security.md)")
     add_web_args(p)
+    p.add_argument("--restart", choices=("no", "on-failure"), default=None,
+                   help="no: a process that dies ends the run (default without --faults); "
+                        "on-failure: restart it with backoff like the systemd units, report "
+                        "one that keeps crashing (default with --faults)")
+    p.add_argument("--faults", default=None, metavar="SPEC",
+                   help="scheduled faults 'T:KIND[:TARGET[:ARG]];...' (T s after start-up): "
+                        "kill:P, stop:P:S, autopilot:V:S, clock:P:S, restart-base, "
+                        "disk:P|all:S (see docs/faults.md)")
     return p.parse_args(argv)
 
 
@@ -393,6 +485,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"pfleet loopback: {e}", file=sys.stderr)
         return 2
     k = len(m.agents)
+    try:
+        faults = parse_faults(args.faults or "", [v.id for v in m.vehicles] + ["base"])
+    except ValueError as e:
+        print(f"pfleet loopback: {e}", file=sys.stderr)
+        return 2
+    restart = args.restart or ("on-failure" if faults else "no")
     particles = args.particles  # None: the mission's (2,000: K = 6 fits 2 cores, see bench)
     # Absolute: the children run from the repository root and resolve relative paths in
     # their configs against the config's folder; the user means relative to here.
@@ -422,8 +520,13 @@ def run(args: argparse.Namespace) -> int:
           f"{run_dir}", flush=True)
     if web is not None:
         print(f"pfleet loopback: live web view at http://{web[0]}:{web[1]}/", flush=True)
+    injector = None
+    if faults:
+        injector = FaultInjector(
+            faults, run_dir, lambda n: _pid(fleet, n), lambda n: _restart_now(fleet, n),
+            [v.id for v in m.vehicles] + ["base"])
     try:
-        outcome, dead = supervise(fleet, args.duration, stop)
+        outcome, dead = supervise(fleet, args.duration, stop, restart, faults, injector)
     finally:
         # 35 processes of K = 16 closing their Zenoh sessions at once need longer
         stragglers = stop_all(fleet.procs, GRACE_S + 0.25 * max(0, len(fleet.procs) - 12))
@@ -431,10 +534,10 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(s, h)
     if view == "tty":
         print()
-    code = {"done": 0, "interrupted": 130, "crashed": 1}[outcome]
+    code = {"done": 0, "interrupted": 130, "crashed": 1, "degraded": 1}[outcome]
     for p in dead:
         print(f"pfleet loopback: {describe_exit(p)}", file=sys.stderr)
-    if dead:
+    if dead and outcome == "crashed":
         print("pfleet loopback: stopped the rest of the fleet", file=sys.stderr)
     if stragglers:
         print(f"pfleet loopback: had to SIGKILL {', '.join(stragglers)}", file=sys.stderr)
@@ -448,9 +551,20 @@ def run(args: argparse.Namespace) -> int:
                     "sensor": args.sensor,
                     "particles": particles or _mission_particles(m), "seed": args.seed,
                     "outcome": outcome,
-                    "crashed": [describe_exit(p).split(";")[0] for p in dead]})
+                    "crashed": [describe_exit(p).split(";")[0] for p in dead],
+                    "restart": restart,
+                    "restarts": {p.name: p.restarts for p in fleet.procs if p.restarts},
+                    "gave_up": {p.name: p.gave_up for p in fleet.procs
+                                if p.gave_up and p.exits and p.exits[-1] != 0}})
+    if injector is not None:
+        roles = {v.id: v.role for v in m.vehicles} | {"base": "base"}
+        summary["faults"] = assess(injector.done, run_dir, m.prefix, roles)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(table(summary))
+    if summary.get("faults"):
+        print(fault_table(summary["faults"]))
+    if summary["restarts"]:
+        print("restarts: " + ", ".join(f"{n} x{c}" for n, c in summary["restarts"].items()))
     print(f"summary: {run_dir / 'summary.json'}")
     if outcome == "interrupted":  # Ctrl-C means "stop now": the picture can wait
         print(f"figure: not drawn after Ctrl-C; `pfleet log plot {run_dir}` draws it")

@@ -137,6 +137,7 @@ class AgentNode(Process):
             local_topic(self.id, name), data, t_ns))
         self._step_timer: Any = None
         self._lost = LostLinkWatch(self.clock.monotonic())
+        self._lost_tick = self.clock.monotonic()
         self._pose_stale = False
 
     @property
@@ -314,7 +315,11 @@ class AgentNode(Process):
 
     def _lost_link(self, t_ns: int) -> None:
         """Once per silence of the base station and every peer: the mission's action."""
-        action = self._lost.check(self.clock.monotonic())
+        mono = self.clock.monotonic()
+        if mono - self._lost_tick > 2.5:  # this process itself was stopped: not a silence
+            self._lost.heard(mono)
+        self._lost_tick = mono
+        action = self._lost.check(mono)
         if action is None:
             return
         self.counters.inc("lost_link.events")

@@ -93,7 +93,7 @@ class LogWriter:
     def __init__(self, path: str | os.PathLike, flush_interval: float = 0.5,
                  metadata: dict[str, str] | None = None, fsync: bool = True,
                  chunk_size: int = 256 * 1024, rotate_bytes: int | None = None,
-                 rotate_s: float | None = None, retry_s: float = 2.0,
+                 rotate_s: float | None = None, retry_s: float = 1.0,
                  append: bool = False) -> None:
         if not flush_interval > 0:
             raise ValueError("flush_interval must be > 0")

@@ -1,6 +1,8 @@
 """``pfleet loopback --faults SPEC``: scheduled faults, and what they cost (from the logs).
 
-SPEC is ``;``-separated entries ``T:KIND[:TARGET[:ARG]]`` (T seconds after start-up):
+SPEC is ``;``-separated entries ``T:KIND[:TARGET[:ARG]]``, T in seconds after the fleet
+is up (every vehicle process and the base station has opened its log; the run's
+``--duration`` still counts from start-up):
 
 ==================  =========================================================  ==========
 KIND                what happens                                               ARG
@@ -21,10 +23,12 @@ The run's ``summary.json`` gets ``faults``: one row per fault with ``recovery_s`
 
 * kill / stop / restart-base of P: recovery = from the kill (the SIGCONT, the SIGTERM)
   to P's next own publication in its log (estimates for an agent, state for the
-  target, health for the base); records lost = P's publications that the base station
-  heard (``base.mcap``) in the 3 s before the fault but that P's own log lacks;
+  target, health for the base); for a kill, records lost = P's publications that the
+  base station heard (``base.mcap``) in the 3 s before the kill but that P's own log
+  lacks (a SIGSTOP and a clean SIGTERM lose nothing by design; the base station's own
+  loss on a kill has no independent witness and is not measured);
 * autopilot: recovery = from the link's return to V's first fresh (non-stale) state;
-* clock: recovery = the longest gap in P's publications in the 10 s after the step,
+* clock: recovery = the longest gap in P's publications in the 3 s after the step,
   minus one nominal period (0 = it never missed a beat);
 * disk: recovery = from the disk's return to P's first record written after it;
   records lost = P's ``log.lost`` counter (its last Health, heard by the base).
@@ -232,7 +236,7 @@ def assess(rows: list[dict[str, Any]], run_dir: Path, prefix: str,
             own = _own_topic(prefix, name, role)
             times = sorted(x.log_time_ns for x in recs(name) if own(x.topic))
             if kind == "clock":
-                win = [t for t in times if t0_ns - 10**9 <= t <= t0_ns + 10 * 10**9]
+                win = [t for t in times if t0_ns - 10**9 <= t <= t0_ns + 3 * 10**9]
                 gaps = [b - a for a, b in zip(win, win[1:], strict=False)]
                 period = 0.1 if role == "agent" else (0.2 if role == "target" else 1.0)
                 r["recovery_s"] = round(max(0.0, max(gaps, default=0) / 1e9 - period), 3) \
@@ -240,7 +244,7 @@ def assess(rows: list[dict[str, Any]], run_dir: Path, prefix: str,
             else:
                 after = [t for t in times if t > t1_ns]
                 r["recovery_s"] = round((after[0] - t1_ns) / 1e9, 3) if after else None
-            if kind in ("kill", "stop") and name != "base":
+            if kind == "kill" and name != "base":
                 mine = {x.payload for x in recs(name) if own(x.topic)}
                 heard = [x for x in recs("base") if own(x.topic)
                          and t0_ns - 3 * 10**9 <= x.log_time_ns <= t0_ns]

@@ -315,6 +315,12 @@ def _restart_now(fleet: Fleet, name: str) -> None:
     _write_json(fleet.run_dir / "fleet.json", _fleet_json(fleet))
 
 
+def _ready(fleet: Fleet) -> bool:
+    """Every vehicle process and the base station has opened its run log."""
+    return all((fleet.run_dir / f"{p.name}.mcap").exists() for p in fleet.procs
+               if p.kind in ("agent", "target", "base"))
+
+
 def _reap(fleet: Fleet, now: float) -> list[Proc]:
     """Restart policy for every child that exited; returns those given up on now."""
     lost = []
@@ -367,6 +373,7 @@ def supervise(fleet: Fleet, duration: float, stop: threading.Event, restart: str
             return "interrupted", []
     t_start = time.monotonic()
     t_end = t_start + duration
+    t_ready: float | None = None  # faults count from when every process has opened its log
     given_up: list[Proc] = []
     try:
         while not stop.is_set():
@@ -379,7 +386,12 @@ def supervise(fleet: Fleet, duration: float, stop: threading.Event, restart: str
             else:
                 given_up += _reap(fleet, now)
             if injector is not None:
-                injector.tick(now - t_start, time.time())
+                if t_ready is None and _ready(fleet):
+                    t_ready = now
+                    print(f"pfleet loopback: fleet up after {now - t_start:.1f} s; faults "
+                          "count from now", file=sys.stderr, flush=True)
+                if t_ready is not None:
+                    injector.tick(now - t_ready, time.time())
             if now >= t_end:
                 return ("degraded" if given_up else "done"), given_up
             stop.wait(0.1 if injector is not None else 0.2)

@@ -1,0 +1,130 @@
+"""Integration: one loopback fleet (real processes) survives every fault of ``--faults``.
+
+One mission-1 run (2 agents, the target, 3 vehicle sims, the base station) with
+``--faults`` (seconds after the fleet is up): SIGKILL a1 (0 s), a -1 h system-clock
+step of a2 through its own clock source (4 s), a1's autopilot link cut while a2's disk
+is full (8 s), the base station and a1's peers hung (SIGSTOP, 13 s) long enough for
+a1's lost-link action (the mission says 3 s), a base-station restart (19 s). Faults
+on one process never overlap, so each recovery is measured alone. Each test below
+checks one property on the run's logs and summary (shared fixture: one run).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from protocol import Estimate, Health
+from protocol.log import read_log, segments
+from tests.test_loopback import RMSE_BOUND_M, _gone, _pids
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[1]
+FAULTS = ("0:kill:a1;4:clock:a2:-3600;8:autopilot:a1:3;8:disk:a2:3;"
+          "13:stop:a2:5;13:stop:t:5;13:stop:base:5;19:restart-base")
+#: estimates: 3 filters x 10 Hz; one second of them is the "at most one second lost" bound
+EST_PER_S = 30
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> tuple[Path, dict, subprocess.CompletedProcess]:
+    root = tmp_path_factory.mktemp("faults")
+    mission = root / "m.toml"
+    mission.write_text((ROOT / "sim" / "missions" / "mission1.toml").read_text()
+                       + "\n[lost_link]\nafter_s = 3.0\n")
+    rd = root / "run"
+    p = subprocess.run(
+        [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", str(mission),
+         "--duration", "38", "--run-dir", str(rd), "--view", "none", "--seed", "4",
+         "--dropout-schedule", "none", "--faults", FAULTS],
+        cwd=ROOT, capture_output=True, text=True, timeout=150)
+    assert p.returncode == 0, p.stdout + p.stderr
+    return rd, json.loads((rd / "summary.json").read_text()), p
+
+
+def _faults(summary: dict) -> dict[str, dict]:
+    return {f["fault"]: f for f in summary["faults"]}
+
+
+def _health(rd: Path, who: str) -> list[Health]:
+    return [r.message for r in read_log(rd / "base.mcap", [f"pfleet/{who}/health"])
+            if r.message is not None]
+
+
+def test_the_fleet_restarts_what_died_and_leaves_nothing_behind(run):
+    rd, s, p = run
+    assert s["outcome"] == "done" and s["restarts"] == {"a1": 1, "base": 1}
+    assert s["gave_up"] == {}
+    assert all(_gone(pid) for pid in _pids(rd).values())
+    assert "4:clock:a2:-3600" in p.stdout and "recovery s" in p.stdout
+    # the restarted processes continued their logs in a new segment (nothing overwritten)
+    assert len(segments(rd / "a1.mcap")) == 2 and len(segments(rd / "base.mcap")) == 2
+
+
+def test_every_fault_recovers_in_bounded_time(run):
+    _rd, s, _p = run
+    f = _faults(s)
+    # restart: 1 s backoff + a cold start of Python, Zenoh and the filters (~3 s here)
+    assert f["0:kill:a1"]["recovery_s"] < 8.0
+    assert f["19:restart-base:base"]["recovery_s"] < 8.0
+    assert f["4:clock:a2:-3600"]["recovery_s"] < 0.5  # never missed more than a beat
+    assert f["8:autopilot:a1:3"]["recovery_s"] < 2.0
+    assert f["8:disk:a2:3"]["recovery_s"] < 2.0  # the log retries every 1 s
+    assert f["13:stop:a2:5"]["recovery_s"] < 1.0
+
+
+def test_at_most_one_second_of_records_lost_per_fault(run):
+    rd, s, _p = run
+    f = _faults(s)
+    assert f["0:kill:a1"]["records_lost"] <= EST_PER_S  # the log flushes every 0.5 s
+    # a full disk loses what is written while it is full, plus at most one second
+    # ... while it is full and until the next retry (1 s), plus at most one second
+    t_disk = f["8:disk:a2:3"]["time"]
+    times = [r.log_time_ns / 1e9 for r in read_log(rd / "a2.mcap", decode_messages=False)]
+    rate = sum(1 for t in times if t_disk - 3 <= t < t_disk) / 3.0  # records/s just before
+    assert 0 < f["8:disk:a2:3"]["records_lost"] <= rate * (3.0 + 1.0 + 1.0)
+    h = _health(rd, "a2")
+    assert any("log" in x.status for x in h) and h[-1].status.get("log") is None
+    assert h[-1].counters["log.lost"] == f["8:disk:a2:3"]["records_lost"]
+
+
+def test_a_clock_step_neither_stops_nor_reorders_the_agent(run):
+    rd, _s, _p = run
+    ests = [r for r in read_log(rd / "a2.mcap", ["pfleet/a2/filter/pf/estimate"])]
+    times = [r.message.time for r in ests if isinstance(r.message, Estimate)]
+    assert times == sorted(times) and len(times) > 100
+    gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+    t_step = _faults(_s)["4:clock:a2:-3600"]["time"]
+    # the 3 s after the step (the disk fills 4 s later): no beat missed
+    assert max(g for g, t in zip(gaps, times[1:], strict=True)
+               if t_step - 1 < t < t_step + 3) < 0.5
+    h = _health(rd, "a2")
+    assert h[-1].counters["clock.steps"] == 1 and "clock" in h[-1].status
+
+
+def test_stale_autopilot_means_no_bearings_and_health_says_why(run):
+    rd, _s, _p = run
+    h = _health(rd, "a1")
+    assert any("autopilot" in x.status for x in h)
+    assert h[-1].counters["bearings.unused_stale_pose"] > 0
+    poses = [r.data["stale"] for r in read_log(rd / "a1.mcap", ["local/a1/pose"])]
+    assert poses == [True, False]
+
+
+def test_silence_of_base_and_peers_makes_the_vehicle_hold_then_resume(run):
+    rd, s, _p = run
+    t_fault = _faults(s)["13:stop:a2:5"]["time"]
+    events = [r.log_time_ns / 1e9 for r in read_log(rd / "a1.mcap", ["local/a1/lost_link"])]
+    assert len(events) == 1 and 3.0 <= events[0] - t_fault <= 5.5
+    assert any("links" in x.status for x in _health(rd, "a1"))
+
+
+def test_tracking_is_bounded_after_all_of_it(run):
+    _rd, s, _p = run
+    for row in s["rows"]:
+        assert row["estimates"] > 100 and row["rmse"] < RMSE_BOUND_M, row

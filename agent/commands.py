@@ -6,12 +6,15 @@ ignored (the ack follows when it finishes); a repeat after it finished gets the 
 acknowledgement again. Vehicle-link calls may take seconds (MAVLink retries), so they
 never run on the main loop: :meth:`CommandRunner.submit` queues, the worker executes
 and puts ``(command, ok, detail)`` on ``results`` for the main loop to acknowledge.
+The backlog is bounded (``MAX_BACKLOG``: one more is refused at once) and a command
+that waited longer than ``EXPIRE_S`` is refused as expired instead of run late.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections import OrderedDict
 from typing import Any
 
@@ -20,6 +23,11 @@ from protocol.messages import VehicleCommand
 
 #: finished command ids remembered for re-acknowledgement
 _REMEMBER = 512
+#: commands waiting at most; one more is refused at once ("backlog full")
+MAX_BACKLOG = 32
+#: a command that waited longer than this is not executed ("expired"): the vehicle
+#: must not run a stale goto minutes late
+EXPIRE_S = 30.0
 
 
 def _point(frame: LocalFrame, p: dict[str, Any]) -> tuple[float, float] | None:
@@ -75,7 +83,8 @@ class CommandRunner:
     def __init__(self, link: Any, frame: LocalFrame) -> None:
         self._link, self._frame = link, frame
         self.results: queue.SimpleQueue[tuple[VehicleCommand, bool, str]] = queue.SimpleQueue()
-        self._todo: queue.SimpleQueue[VehicleCommand | None] = queue.SimpleQueue()
+        self._todo: queue.SimpleQueue[tuple[VehicleCommand, float] | None] = queue.SimpleQueue()
+        self.expire_s = EXPIRE_S
         self._running: set[str] = set()
         self._done: OrderedDict[str, tuple[bool, str]] = OrderedDict()
         self._lock = threading.Lock()
@@ -83,14 +92,17 @@ class CommandRunner:
         self._thread.start()
 
     def submit(self, cmd: VehicleCommand) -> tuple[bool, str] | None:
-        """Queue ``cmd``; returns the earlier result for a finished duplicate, else None."""
+        """Queue ``cmd``; returns the earlier result for a finished duplicate (or the
+        refusal when the backlog is full), else None."""
         with self._lock:
             if cmd.command_id in self._done:
                 return self._done[cmd.command_id]
             if cmd.command_id in self._running:
                 return None
+            if len(self._running) >= MAX_BACKLOG:
+                return False, f"backlog full ({MAX_BACKLOG} commands waiting): refused"
             self._running.add(cmd.command_id)
-        self._todo.put(cmd)
+        self._todo.put((cmd, time.monotonic()))
         return None
 
     def forget_done(self) -> None:
@@ -101,13 +113,18 @@ class CommandRunner:
 
     def _work(self) -> None:
         while True:
-            cmd = self._todo.get()
-            if cmd is None:
+            item = self._todo.get()
+            if item is None:
                 return
-            try:
-                ok, detail = execute(self._link, self._frame, cmd)
-            except Exception as e:  # a failing command must not kill the worker
-                ok, detail = False, f"{type(e).__name__}: {e}"[:500]
+            cmd, queued = item
+            waited = time.monotonic() - queued
+            if waited > self.expire_s:
+                ok, detail = False, f"expired: waited {waited:.0f} s in the backlog"
+            else:
+                try:
+                    ok, detail = execute(self._link, self._frame, cmd)
+                except Exception as e:  # a failing command must not kill the worker
+                    ok, detail = False, f"{type(e).__name__}: {e}"[:500]
             with self._lock:
                 self._running.discard(cmd.command_id)
                 self._done[cmd.command_id] = (ok, detail)

@@ -52,12 +52,16 @@ import numpy as np
 from protocol.linkspec import LINK_MODELS, LinkSpec, LinkSpecError, parse_link_spec
 
 __all__ = [
-    "DELIVER", "LINK_MODELS", "MAX_QUEUE", "LinkEmulator", "LinkSpec", "LinkSpecError",
+    "DELIVER", "LINK_MODELS", "MAX_QUEUE", "MAX_SPECS", "LinkEmulator", "LinkSpec", "LinkSpecError",
     "Verdict", "parse_link_spec",
 ]
 
 #: Delayed messages held at most per receiver; beyond it a message is dropped ("queue_full").
 MAX_QUEUE = 10_000
+#: Specs held at most; adding one more forgets the oldest (counted in ``evicted``).
+MAX_SPECS = 64
+#: Vehicles whose position is remembered (``range`` model); the oldest is forgotten.
+MAX_POSITIONS = 256
 
 
 def _crc(name: str) -> int:
@@ -105,6 +109,7 @@ class LinkEmulator:
         self._positions: dict[str, np.ndarray] = {}
         self._queue: list[tuple[float, int, str, Any]] = []
         self._qseq = 0
+        self.evicted = 0  # specs forgotten because MAX_SPECS were held
 
     # --- configuration -------------------------------------------------------
     def add(self, spec: LinkSpec, now: float) -> None:
@@ -115,26 +120,41 @@ class LinkEmulator:
         t_until = math.inf if spec.duration is None else t_from + spec.duration
         self._serial += 1
         self._specs.append(_Active(self._serial, spec, t_from, t_until))
+        if len(self._specs) > MAX_SPECS:
+            self._keep(self._specs[-MAX_SPECS:])
+            self.evicted += 1
+
+    def _keep(self, specs: list[_Active]) -> None:
+        """Hold only ``specs``; the random streams and chain states of the rest go too."""
+        self._specs = specs
+        live = {a.serial for a in specs}
+        for d in (self._rngs, self._bad):
+            for key in [k for k in d if k[0] not in live]:
+                del d[key]
 
     def clear(self, links: Iterable[str] | None = None) -> int:
         """Remove specs (all, or those naming any of ``links``); returns how many."""
         if links is None:
             n = len(self._specs)
-            self._specs.clear()
+            self._keep([])
             return n
         wanted = set(links)
         keep = [a for a in self._specs if not (wanted & set(a.spec.links))]
         n = len(self._specs) - len(keep)
-        self._specs = keep
+        self._keep(keep)
         return n
 
     def set_position(self, vehicle: str, pos: np.ndarray) -> None:
         """Latest known position (local frame, metres) of a vehicle, for ``range``."""
+        self._positions.pop(vehicle, None)
         self._positions[vehicle] = np.asarray(pos, dtype=float)
+        if len(self._positions) > MAX_POSITIONS:
+            del self._positions[next(iter(self._positions))]
 
     def active_specs(self, t: float) -> list[LinkSpec]:
         """Specs active at ``t`` (expired ones are forgotten)."""
-        self._specs = [a for a in self._specs if a.t_until > t]
+        if any(a.t_until <= t for a in self._specs):
+            self._keep([a for a in self._specs if a.t_until > t])
         return [a.spec for a in self._specs if a.active(t)]
 
     def dropout_active(self, t: float, senders: Iterable[str] = ()) -> bool:
@@ -198,7 +218,7 @@ class LinkEmulator:
         reason: str | None = None
         delay = 0.0
         if any(a.t_until <= t for a in self._specs):
-            self._specs = [a for a in self._specs if a.t_until > t]
+            self._keep([a for a in self._specs if a.t_until > t])
         for active in self._specs:
             if not (active.active(t) and active.spec.covers(sender, self.receiver)):
                 continue

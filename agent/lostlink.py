@@ -57,6 +57,15 @@ def policy_from(doc: Any) -> LostLinkPolicy:
                           action if action in ACTIONS else "station_keep")
 
 
+def roster_from(doc: Any) -> frozenset[str] | None:
+    """The vehicle ids of a mission document (None when it names none): peers outside
+    it are refused, so no per-peer table grows with ids that arrive."""
+    v = doc.get("vehicles") if isinstance(doc, dict) else None
+    if not isinstance(v, dict) or not v:
+        return None
+    return frozenset(str(k) for k in list(v)[:1024])
+
+
 class LostLinkWatch:
     """Silence detector: :meth:`heard` on every message from another process,
     :meth:`check` every tick; it returns the action once when a silence begins."""

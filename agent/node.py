@@ -50,7 +50,7 @@ from agent.feed import (
     local_topic,
 )
 from agent.geo import LocalFrame
-from agent.lostlink import LostLinkWatch, policy_from
+from agent.lostlink import LostLinkWatch, policy_from, roster_from
 from agent.publish import step_messages
 from agent.security import LOCAL_REFUSED, agent_security, command_id
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
@@ -138,6 +138,8 @@ class AgentNode(Process):
         self._step_timer: Any = None
         self._lost = LostLinkWatch(self.clock.monotonic())
         self._lost_tick = self.clock.monotonic()
+        #: vehicle ids of the mission (None until a mission arrives: everyone)
+        self._roster: frozenset[str] | None = None
         self._pose_stale = False
 
     @property
@@ -219,6 +221,7 @@ class AgentNode(Process):
             self.counters.inc("commands.mission")
             self.bounds = bounds_for(self.cfg.area, msg.document)
             self._lost.policy = policy_from(msg.document)
+            self._roster = roster_from(msg.document)
             self._ack(msg.mission_id, True, f"mission {msg.mission_id} v{msg.version} noted",
                       t_ns)
             return
@@ -227,6 +230,11 @@ class AgentNode(Process):
             return
         if self.core is None:
             return  # a target consumes nothing else
+        if self._roster is not None:
+            info = self.keys.parse(item.key)
+            if info is None or info.owner not in self._roster:
+                self.counters.inc("refused.not_in_roster")  # before it can grow a table
+                return
         self._record(item.key, item.payload, t_ns, item.recv_time_ns)
         fed = feed(self.core, self.keys, item.key, msg, t)
         if fed.verdict is not None:
@@ -264,7 +272,8 @@ class AgentNode(Process):
         assert self._runner is not None
         earlier = self._runner.submit(cmd)
         if earlier is not None:
-            self.counters.inc("commands.duplicate")
+            self.counters.inc("commands.refused_backlog" if earlier[1].startswith("backlog")
+                              else "commands.duplicate")
             self._ack(cmd.command_id, earlier[0], earlier[1], t_ns)
 
     def _link_command(self, item: Received, msg: LinkCommand, t_ns: int) -> None:

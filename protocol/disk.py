@@ -30,8 +30,9 @@ def add_disk_args(p: argparse.ArgumentParser) -> None:
                         "0.5 s, so a power cut loses at most that)")
     g.add_argument("--rotate-mb", type=float, default=None, metavar="MB",
                    help="start a new log segment (<name>.001.mcap, ...) after MB megabytes")
-    g.add_argument("--rotate-s", type=float, default=None, metavar="S",
-                   help="start a new log segment every S seconds")
+    g.add_argument("--rotate-s", type=float, default=3600.0, metavar="S",
+                   help="start a new log segment every S seconds (default 3600: also "
+                        "bounds the in-memory MCAP index, ~18 MB per hour of log)")
     g.add_argument("--keep-runs", type=int, default=None, metavar="N",
                    help="at start, delete this process's oldest sibling run directories "
                         "beyond the newest N (the current one included)")

@@ -157,9 +157,13 @@ def render(v: ViewInput) -> str:
     for proc, (rt, h) in sorted(m.health.items()):
         tot = counter_totals(h.counters)
         rows.append([proc, h.role, str(tot["rx"]), str(tot["drop"]), str(tot["reject"]),
-                     str(h.step_overruns), _num(h.mavlink_age, "{:.1f}s"), _age(now - rt)])
+                     str(h.step_overruns), _num(h.mavlink_age, "{:.1f}s"), _age(now - rt),
+                     "NO LOG" if h.counters.get("log.disabled") else
+                     str(h.counters.get("log.lost", 0))])
     lines += _table(["process", "role", "rx", "dropped", "rejected", "overruns", "mavlink",
-                     "health age"], rows)
+                     "health age", "log lost"], rows)
+    for proc, (_rt, h) in sorted(m.health.items()):  # why a process is degraded
+        lines += [f"!! {proc} {k}: {t}" for k, t in sorted(h.status.items())]
     if m.last_reject:
         lines.append(f"last rejected: {m.last_reject}")
     lines += security_lines(m.health, v.insecure, v.security_counters)

@@ -90,3 +90,17 @@ def test_real_outages_are_shown_apart_from_the_commanded_link_loss() -> None:
     assert "links: nominal" in text  # nothing commanded ...
     assert "REAL OUTAGES (sender>receiver, as the receiver hears it): a1>a2 12s gone" in text
     assert "t>a2" not in text  # ... and t is heard
+
+
+def test_render_shows_log_loss_and_why_a_process_is_degraded() -> None:
+    from protocol import Health
+
+    m = Monitor(target="t")
+    m.on_message("pfleet/a1/health", Health("a1", "agent", 1.0, {"log.lost": 443},
+                                            status={"log": "log writes failing (full)"}), 1.0)
+    m.on_message("pfleet/a2/health", Health("a2", "agent", 1.0, {"log.disabled": 1}), 1.0)
+    text = render(ViewInput(m, 1.5, "m", 1.0, (("a1", "agent"), ("a2", "agent")), {}, ()))
+    a1 = [x for x in text.splitlines() if x.startswith("a1 ") and " agent " in x][-1]
+    a2 = [x for x in text.splitlines() if x.startswith("a2 ") and " agent " in x][-1]
+    assert a1.split()[-1] == "443" and a2.split()[-1] == "LOG"
+    assert "!! a1 log: log writes failing (full)" in text

@@ -16,6 +16,8 @@ KIND                what happens                                               A
 ``disk:P:S``        fill P's disk for S s (``all``: every vehicle process and  S (5)
                     the base): RLIMIT_FSIZE of P lowered to 1 byte, so every
                     write fails as on a full disk, then restored
+``flood:P:S``       flood P with bad and oversized payloads for S s           S (5)
+                    (``sim/flood.py``, its own process and Zenoh session)
 ==================  =========================================================  ==========
 
 The run's ``summary.json`` gets ``faults``: one row per fault with ``recovery_s`` and
@@ -29,7 +31,8 @@ The run's ``summary.json`` gets ``faults``: one row per fault with ``recovery_s`
   loss on a kill has no independent witness and is not measured);
 * autopilot: recovery = from the link's return to V's first fresh (non-stale) state;
 * clock: recovery = the longest gap in P's publications in the 3 s after the step,
-  minus one nominal period (0 = it never missed a beat);
+  minus one nominal period (0 = it never missed a beat); flood: the same over the
+  flood and the second after it;
 * disk: recovery = from the disk's return to P's first record written after it;
   records lost = P's ``log.lost`` counter (its last Health, heard by the base).
 """
@@ -49,6 +52,7 @@ from typing import Any
 KINDS: dict[str, tuple[bool, float | None]] = {
     "kill": (True, None), "stop": (True, 5.0), "autopilot": (True, 5.0),
     "clock": (True, -3600.0), "restart-base": (False, None), "disk": (True, 5.0),
+    "flood": (True, 5.0),
 }
 
 
@@ -88,7 +92,7 @@ def parse_faults(text: str, names: list[str]) -> tuple[Fault, ...]:
         elif not target:
             raise ValueError(f"{where}: {kind} needs a target process")
         allowed = names + (["all"] if kind == "disk" else [])
-        if kind == "autopilot":
+        if kind in ("autopilot", "flood"):
             allowed = [n for n in names if n != "base"]
         if target not in allowed:
             raise ValueError(f"{where}: unknown target {target!r} (one of {', '.join(allowed)})")
@@ -98,7 +102,7 @@ def parse_faults(text: str, names: list[str]) -> tuple[Fault, ...]:
                 arg = float(parts[3])
             except ValueError:
                 raise ValueError(f"{where}: bad argument {parts[3]!r}") from None
-            if kind in ("stop", "autopilot", "disk") and not arg > 0:
+            if kind in ("stop", "autopilot", "disk", "flood") and not arg > 0:
                 raise ValueError(f"{where}: duration must be > 0")
         out.append(Fault(at, kind, target, arg))
     return tuple(sorted(out, key=lambda f: f.at))
@@ -130,7 +134,10 @@ class FaultInjector:
     pid: Callable[[str], int | None]
     restart: Callable[[str], None]
     names: list[str]
+    endpoint: Callable[[str], str] = lambda _n: ""
+    prefix: str = "pfleet"
     done: list[dict[str, Any]] = field(default_factory=list)
+    _children: list[Any] = field(default_factory=list)
     _pending: list[Fault] = field(default_factory=list)
     _ends: list[tuple[float, Callable[[], None], dict[str, Any]]] = field(default_factory=list)
     _offsets: dict[str, float] = field(default_factory=dict)
@@ -188,13 +195,31 @@ class FaultInjector:
             for pid in pids:
                 _fsize(pid, 1)
             self._later(f, now, lambda: [_fsize(pid, None) for pid in pids], row)
+        elif f.kind == "flood":
+            import subprocess
+            import sys
+
+            assert f.arg is not None
+            log = open(self.run_dir / "logs" / f"flood-{name}.log", "ab")  # noqa: SIM115
+            self._children.append(subprocess.Popen(
+                [sys.executable, "-m", "sim.flood", "--connect", self.endpoint(name),
+                 "--prefix", self.prefix, "--target", name, "--for", f"{f.arg:g}",
+                 "--sender", next((n for n in self.names if n not in (name, "base")), "a2")],
+                stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                cwd=Path(__file__).resolve().parents[1]))
+            log.close()
+            self._later(f, now, lambda: None, row)
 
     def finish(self) -> None:
-        """End every fault still in force (SIGCONT, limits restored)."""
+        """End every fault still in force (SIGCONT, limits restored, floods stopped)."""
         for _at, fn, _row in self._ends:
             with contextlib.suppress(Exception):
                 fn()
         self._ends.clear()
+        for c in self._children:
+            with contextlib.suppress(Exception):
+                c.terminate()
+                c.wait(timeout=5)
 
 
 # --------------------------------------------------------------------- assessment
@@ -232,11 +257,12 @@ def assess(rows: list[dict[str, Any]], run_dir: Path, prefix: str,
         name, kind = r["target"], r["kind"]
         t0_ns, t1_ns = int(r["time"] * 1e9), int(r["end"] * 1e9)
         role = roles.get(name, "agent")
-        if kind in ("kill", "stop", "restart-base", "clock") and name in roles:
+        if kind in ("kill", "stop", "restart-base", "clock", "flood") and name in roles:
             own = _own_topic(prefix, name, role)
             times = sorted(x.log_time_ns for x in recs(name) if own(x.topic))
-            if kind == "clock":
-                win = [t for t in times if t0_ns - 10**9 <= t <= t0_ns + 3 * 10**9]
+            if kind in ("clock", "flood"):
+                t_to = t0_ns + 3 * 10**9 if kind == "clock" else t1_ns + 10**9
+                win = [t for t in times if t0_ns - 10**9 <= t <= t_to]
                 gaps = [b - a for a, b in zip(win, win[1:], strict=False)]
                 period = 0.1 if role == "agent" else (0.2 if role == "target" else 1.0)
                 r["recovery_s"] = round(max(0.0, max(gaps, default=0) / 1e9 - period), 3) \

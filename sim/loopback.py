@@ -466,7 +466,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--faults", default=None, metavar="SPEC",
                    help="scheduled faults 'T:KIND[:TARGET[:ARG]];...' (T s after start-up): "
                         "kill:P, stop:P:S, autopilot:V:S, clock:P:S, restart-base, "
-                        "disk:P|all:S (see docs/faults.md)")
+                        "disk:P|all:S, flood:V:S (see docs/faults.md)")
     return p.parse_args(argv)
 
 
@@ -536,7 +536,8 @@ def run(args: argparse.Namespace) -> int:
     if faults:
         injector = FaultInjector(
             faults, run_dir, lambda n: _pid(fleet, n), lambda n: _restart_now(fleet, n),
-            [v.id for v in m.vehicles] + ["base"])
+            [v.id for v in m.vehicles] + ["base"], endpoint=lambda n: fleet.endpoints[n],
+            prefix=m.prefix)
     try:
         outcome, dead = supervise(fleet, args.duration, stop, restart, faults, injector)
     finally:

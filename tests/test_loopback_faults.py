@@ -4,7 +4,8 @@ One mission-1 run (2 agents, the target, 3 vehicle sims, the base station) with
 ``--faults`` (seconds after the fleet is up): SIGKILL a1 (0 s), a -1 h system-clock
 step of a2 through its own clock source (4 s), a1's autopilot link cut while a2's disk
 is full (8 s), the base station and a1's peers hung (SIGSTOP, 13 s) long enough for
-a1's lost-link action (the mission says 3 s), a base-station restart (19 s). Faults
+a1's lost-link action (the mission says 3 s), a base-station restart while a2 is
+flooded with bad and oversized payloads (19 s). Faults
 on one process never overlap, so each recovery is measured alone. Each test below
 checks one property on the run's logs and summary (shared fixture: one run).
 """
@@ -26,7 +27,7 @@ pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[1]
 FAULTS = ("0:kill:a1;4:clock:a2:-3600;8:autopilot:a1:3;8:disk:a2:3;"
-          "13:stop:a2:5;13:stop:t:5;13:stop:base:5;19:restart-base")
+          "13:stop:a2:5;13:stop:t:5;13:stop:base:5;19:restart-base;19:flood:a2:3")
 #: estimates: 3 filters x 10 Hz; one second of them is the "at most one second lost" bound
 EST_PER_S = 30
 
@@ -76,6 +77,7 @@ def test_every_fault_recovers_in_bounded_time(run):
     assert f["8:autopilot:a1:3"]["recovery_s"] < 2.0
     assert f["8:disk:a2:3"]["recovery_s"] < 2.0  # the log retries every 1 s
     assert f["13:stop:a2:5"]["recovery_s"] < 1.0
+    assert f["19:flood:a2:3"]["recovery_s"] < 0.5  # a flood never stalls the agent
 
 
 def test_at_most_one_second_of_records_lost_per_fault(run):
@@ -122,6 +124,13 @@ def test_silence_of_base_and_peers_makes_the_vehicle_hold_then_resume(run):
     events = [r.log_time_ns / 1e9 for r in read_log(rd / "a1.mcap", ["local/a1/lost_link"])]
     assert len(events) == 1 and 3.0 <= events[0] - t_fault <= 5.5
     assert any("links" in x.status for x in _health(rd, "a1"))
+
+
+def test_a_flood_is_rejected_and_counted(run):
+    rd, _s, _p = run
+    h = _health(rd, "a2")[-1]
+    assert sum(v for k, v in h.counters.items() if k.startswith("inbox.rejected.")) >= 30
+    assert "flood: " in (rd / "logs" / "flood-a2.log").read_text()
 
 
 def test_tracking_is_bounded_after_all_of_it(run):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -127,3 +128,67 @@ def test_bad_disk_options_exit_2(tmp_path, bad):
                         str(tmp_path / "x.toml"), *bad], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 2 and bad[0] in p.stderr
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 64 kB tmpfs, filled (RLIMIT_FSIZE would also fail Zenoh's /dev/shm segment,
+    which a full data disk does not)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs (needs root): {r.stderr.strip()}")
+    try:
+        with open(mnt / "fill", "wb", buffering=0) as f, contextlib.suppress(OSError):
+            f.write(b"\0" * 200_000)
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+@pytest.mark.integration
+def test_an_agent_started_on_a_full_disk_runs_without_a_log_and_says_so(tmp_path, full_disk):
+    import signal
+    import socket
+
+    from protocol import Health, Keys
+    from protocol.inbox import Inbox
+    from protocol.mesh import Mesh
+    from tests.test_agent_live import _config
+
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        mport = s.getsockname()[1]
+    cfg = tmp_path / "a1.toml"
+    cfg.write_text(_config("a1", {"a1": ports[0]}, mport, full_disk / "run"))
+    p = subprocess.Popen([sys.executable, "-m", "pfleet_cli", "agent", "--config", str(cfg)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        spec = {"listen": [f"tcp/127.0.0.1:{ports[1]}"], "multicast_scouting": False,
+                "connect": [f"tcp/127.0.0.1:{ports[0]}"]}
+        with Mesh(spec, Keys("pfleet")) as mesh:
+            inbox = Inbox()
+            mesh.subscribe(Keys("pfleet").health("a1"), inbox)
+            health = None
+            end = time.monotonic() + 30
+            while health is None and time.monotonic() < end:
+                item = inbox.get(timeout=0.5)
+                if item is not None and isinstance(item.message, Health):
+                    health = item.message
+        assert health is not None, "no Health from the agent"
+        assert "running without a log" in health.status.get("log", "")
+        assert health.counters["log.disabled"] == 1
+        p.send_signal(signal.SIGTERM)
+        _out, err = p.communicate(timeout=10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0 and "running without a log" in err

@@ -35,7 +35,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Footer
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from . import _check
 from .codec import SCHEMA_VERSION, decode, encode
@@ -145,7 +145,11 @@ class LogWriter:
     def _open_segment(self, path: Path) -> None:
         f: IO[bytes] = open(path, "wb")  # noqa: SIM115 (closed in _close_segment)
         try:
-            w = Writer(f, chunk_size=self._chunk_size, compression=CompressionType.NONE)
+            # no per-chunk message indexes: they cost ~12 MB of RAM per hour of log
+            # (a 0.5 s flush = 7,200 chunks/h x ~20 channels); readers need the chunk
+            # indexes only (the summary still lists every chunk and channel)
+            w = Writer(f, chunk_size=self._chunk_size, compression=CompressionType.NONE,
+                       index_types=IndexType.ALL & ~IndexType.MESSAGE)
             w.start(profile="", library="pfleet protocol.log")
             w.add_metadata("pfleet", {**self._meta, "segment": str(self.segments)})
             self._file, self._writer = f, w

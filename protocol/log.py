@@ -167,7 +167,7 @@ class LogWriter:
             raise
         self.segments += 1
 
-    def _close_segment(self, finish: bool) -> None:
+    def _close_segment(self, finish: bool, sync: bool = True) -> None:
         f, w, self._file, self._writer = self._file, self._writer, None, None
         if f is None:
             return
@@ -175,7 +175,7 @@ class LogWriter:
             if finish and w is not None:
                 w.finish()
                 f.flush()
-                if self._fsync:
+                if self._fsync and sync:
                     os.fsync(f.fileno())
         except OSError as e:
             self._failed(e)
@@ -272,25 +272,31 @@ class LogWriter:
             self._dirty = True
             self._unflushed += 1
 
-    def _flush(self) -> None:
+    def _flush(self, sync: bool = True) -> None:
         assert self._writer is not None and self._file is not None
         self._writer.flush()  # closes the chunk in progress and flushes the file object
-        if self._fsync:
+        if self._fsync and sync:
             os.fsync(self._file.fileno())
         self._dirty = False
         self._unflushed = 0
         self._good_offset = self._file.tell()
 
-    def _flush_safe(self) -> None:
+    def _flush_safe(self, sync: bool = True) -> int | None:
+        """Flush (and fsync, unless ``sync`` is False); with ``sync`` False returns a
+        duplicate of the file descriptor to fsync outside the lock (or None)."""
         if self._writer is None:
             self._retry()
-            return
+            return None
         try:
-            if self._dirty:
-                self._flush()
+            dirty = self._dirty
+            if dirty:
+                self._flush(sync)
             self._maybe_rotate()
+            if dirty and not sync and self._fsync and self._file is not None:
+                return os.dup(self._file.fileno())
         except OSError as e:
             self._failed(e)
+        return None
 
     def flush(self) -> None:
         """Make everything written so far durable (against a kill; with fsync, a power cut)."""
@@ -300,14 +306,27 @@ class LogWriter:
 
     def _flusher(self) -> None:
         while not self._stop.wait(self.flush_interval):
+            fd = None
             with self._lock:
                 if self._closed:
                     return
                 try:
-                    self._flush_safe()
+                    fd = self._flush_safe(sync=False)
+                    seg = self.segments
                 except Exception as e:  # the flush thread must never die
                     self.errors += 1
                     self._error = f"{type(e).__name__}: {e}"
+            if fd is None:
+                continue
+            # fsync without the lock: a slow disk must not stall the writers (the loop)
+            try:
+                os.fsync(fd)
+            except OSError as e:
+                with self._lock:
+                    if not self._closed and self.segments == seg and self._file is not None:
+                        self._failed(e)
+            finally:
+                os.close(fd)
 
     @property
     def status(self) -> str | None:
@@ -330,9 +349,12 @@ class LogWriter:
             if self._closed:
                 return
             self._closed = True
-            self._close_segment(finish=True)
+            # no fsync here: a clean close hands everything to the OS, which writes it
+            # back (and syncs at shutdown); the periodic fsync bounds a power cut while
+            # running, and an fsync on a busy disk could hold up the exit for seconds
+            self._close_segment(finish=True, sync=False)
         if self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout=0.5)  # (it may be in an fsync; a daemon thread)
 
 
 def _count_from(path: str | os.PathLike, offset: int) -> int:

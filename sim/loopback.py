@@ -240,22 +240,27 @@ def _pdeathsig() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-def _child_env(p: Proc) -> dict[str, str]:
-    """Each child's own clock control file (``--faults clock``) and, as a restarted
-    process must not overwrite its log, log segments appended (protocol.shell)."""
+def _child_env(p: Proc, restart: bool) -> dict[str, str]:
+    """Each child's own clock control file (``--faults clock``); a restarted process
+    must not overwrite its log, so it continues in the next segment (protocol.shell)."""
     run_dir = p.log.parent.parent
-    return {**os.environ, "PFLEET_CLOCK_CONTROL": str(FaultInjector.clock_file(run_dir, p.name)),
-            "PFLEET_LOG_APPEND": "1"}
+    env = {**os.environ,
+           "PFLEET_CLOCK_CONTROL": str(FaultInjector.clock_file(run_dir, p.name))}
+    if restart:
+        env["PFLEET_LOG_APPEND"] = "1"
+    return env
 
 
 def start(p: Proc) -> None:
     """Start one child in its own process group, output to its log (or the terminal;
     a restart appends to the log)."""
-    out: Any = open(p.log, "ab" if p.popen is not None else "wb")  # noqa: SIM115 (closed below)
+    restart = p.popen is not None
+    out: Any = open(p.log, "ab" if restart else "wb")  # noqa: SIM115 (closed below)
     try:
         stdout = None if p.tty else out
         p.popen = subprocess.Popen(p.argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=out,
-                                   preexec_fn=_pdeathsig, close_fds=True, env=_child_env(p),
+                                   preexec_fn=_pdeathsig, close_fds=True,
+                                   env=_child_env(p, restart),
                                    cwd=Path(__file__).resolve().parents[1])
         p.started = time.monotonic()
     finally:

@@ -12,7 +12,9 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
   then publishes and records bearings, estimates and due gossip; a step that starts
   more than one period late counts as an overrun (the schedule re-anchors);
 * every ``1 / state_rate_hz``: publishes the vehicle's state (the target's is the ground
-  truth); every ``1 / health_rate_hz``: a Health message.
+  truth); every ``1 / health_rate_hz``: a Health message; every second: the lost-link
+  watch (:mod:`agent.lostlink`: base station and peers silent -> the mission's action;
+  a stale autopilot link -> ``core.set_pose_stale``, recorded as ``local/{id}/pose``).
 
 A ``target`` process runs the same loop without a core: state, commands, health.
 The loop, the publisher cache, counters, rate limiters, the log and shutdown are the

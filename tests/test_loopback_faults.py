@@ -123,7 +123,9 @@ def test_silence_of_base_and_peers_makes_the_vehicle_hold_then_resume(run):
     t_fault = _faults(s)["13:stop:a2:5"]["time"]
     events = [r.log_time_ns / 1e9 for r in read_log(rd / "a1.mcap", ["local/a1/lost_link"])]
     assert len(events) == 1 and 3.0 <= events[0] - t_fault <= 5.5
-    assert any("links" in x.status for x in _health(rd, "a1"))
+    # its own record of its Health (the base station was hung meanwhile)
+    own = [r.message for r in read_log(rd / "a1.mcap", ["pfleet/a1/health"])]
+    assert any("links" in h.status for h in own if h is not None)
 
 
 def test_a_flood_is_rejected_and_counted(run):

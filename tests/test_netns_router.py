@@ -14,6 +14,7 @@ tested).
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -23,6 +24,7 @@ from pathlib import Path
 import pytest
 
 from tests.netns_lab import NetnsLab, unavailable_reason
+from tests.test_agent_live import _config as _live_config
 
 pytestmark = pytest.mark.integration
 
@@ -41,31 +43,14 @@ while True:
 RECOVER_S = 10.0  # Zenoh's client reconnect (measured ~1 s on loopback) + our 0.5 s flush
 
 
-def _config(vid: str, seed: int, router: str, run_dir: Path) -> str:
-    return f"""
-seed = {seed}
-run_dir = "{run_dir}"
-gossip_rate_hz = 4.0
-[vehicle]
-id = "{vid}"
-role = "agent"
-[mavlink]
-endpoint = "udpin:127.0.0.1:14550"
-[datum]
-lat = 41.73
-lon = -71.32
-[area]
-xmin = -100.0
-ymin = -20.0
-xmax = 100.0
-ymax = 120.0
-[zenoh]
-mode = "client"
-connect = ["{router}"]
-multicast_scouting = false
-[filters.pf]
-num_particles = 300
-"""
+def _config(vid: str, router: str, run_dir: Path) -> str:
+    """tests/test_agent_live's agent config, in Zenoh client mode through the router only
+    (the vehicle sim on the host's own 127.0.0.1:14550)."""
+    text = _live_config(vid, {vid: 0}, 14550, run_dir)
+    text = re.sub(r"\[zenoh\]\n(?:[a-z_]+ = .*\n)+", f'[zenoh]\nmode = "client"\nconnect = '
+                  f'["{router}"]\nmulticast_scouting = false\n', text)
+    assert 'mode = "client"' in text
+    return text
 
 
 def _gossip_times(log: Path, sender: str) -> list[float]:
@@ -100,9 +85,9 @@ def test_router_restart_the_agents_reconnect_and_gossip_again(tmp_path: Path) ->
             start("router", "r", ["-c", ROUTER, router])
             for i, vid in enumerate(("a1", "a2")):
                 run = tmp_path / vid
-                (tmp_path / f"{vid}.toml").write_text(_config(vid, 21 + i, router, run))
+                (tmp_path / f"{vid}.toml").write_text(_config(vid, router, run))
                 start(f"sim-{vid}", vid, ["-m", "pfleet_cli", "vehicle-sim", "--id", vid,
-                                          "--mavlink", "udpout:127.0.0.1:14550",
+                                          "--mavlink", "udpin:127.0.0.1:14550",
                                           "--lat", "41.73", "--lon", f"{-71.32 + 0.0005 * i}"])
                 start(vid, vid, ["-m", "pfleet_cli", "agent", "--config",
                                  str(tmp_path / f"{vid}.toml")])

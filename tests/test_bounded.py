@@ -86,3 +86,34 @@ def test_the_base_station_refuses_ids_outside_the_mission_roster(tmp_path):
     ok = type(state)(**{**vars(state), "vehicle": "a1"})
     base.handle(Received("pfleet/a1/state", encode(ok), ok, 0), 0.0)
     assert set(base.monitor.states) == {"a1"}
+
+
+def test_restart_policy_backs_off_like_the_units_and_gives_up_on_a_crash_loop():
+    from sim.supervise import RestartPolicy
+
+    p = RestartPolicy()
+    assert p.on_exit(0, 10.0, 0.0) is None and p.on_exit(2, 10.0, 0.0) is None
+    assert "configuration" in (p.gave_up or "")
+    p = RestartPolicy()
+    delays = [p.on_exit(-9, 10.0 + i, 9.0 + i) for i in range(6)]
+    assert delays[:5] == [1.0, 2.0, 4.0, 8.0, 8.0] and delays[5] is None
+    assert "crash loop" in (p.gave_up or "")
+    q = RestartPolicy()
+    q.on_exit(1, 5.0, 0.0)
+    assert q.on_exit(1, 100.0, 50.0) == 1.0  # ran 50 s: the backoff starts again
+
+
+def test_fault_spec_is_validated():
+    import pytest
+
+    from sim.faults import parse_faults
+
+    names = ["a1", "a2", "t", "base"]
+    f = parse_faults("9:disk:all:2;1:kill:a1;4:clock:a2", names)
+    assert [(x.at, x.kind, x.target, x.arg) for x in f] == [
+        (1.0, "kill", "a1", None), (4.0, "clock", "a2", -3600.0), (9.0, "disk", "all", 2.0)]
+    assert parse_faults("3:restart-base", names)[0].target == "base"
+    for bad in ("x:kill:a1", "1:explode:a1", "1:kill:a9", "1:autopilot:base:3", "1:stop:a1:0",
+                "1:kill"):
+        with pytest.raises(ValueError):
+            parse_faults(bad, names)

@@ -173,8 +173,8 @@ class AgentNode(Process):
         self._record(local_topic(self.id, LOCAL_REFUSED), {
             "key": item.key, "type": msg.TYPE, "reason": reason,
             "issuer": getattr(msg, "issuer", "")}, t_ns)
-        if self._reject_log.allow(f"refused.{reason}", t_ns / 1e9):
-            log.warning("refused %s on %s: %s", msg.TYPE, item.key, reason)
+        self.limiter.log(log, f"refused.{reason}", logging.WARNING, "refused %s on %s: %s",
+                         msg.TYPE, item.key, reason)
         self._ack(command_id(msg), False, f"refused: {reason}", t_ns, reason)
         return True
 

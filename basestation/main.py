@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import shutil
 import sys
 import time
@@ -120,6 +121,10 @@ class BaseStation:
         self.peers = PeerWatch("base", keys, lambda name, data, t_ns: self.log.write(
             f"local/{name}", data, log_time_ns=t_ns))  # real outages: protocol/peers.py
         self.silent: set[str] = set()
+        #: ids a key may name: the mission's vehicles, the base station, "all" (anything
+        #: else is refused before it can grow a table, the log's channel list included)
+        self.roster = frozenset(v.id for v in mission.vehicles) | {"base", "all"}
+        self.refused = 0
         self.web: WebHook | None = None
 
     def note(self, text: str, level: int = logging.INFO) -> None:
@@ -144,6 +149,10 @@ class BaseStation:
                 self.tracker.on_alive(info.owner, item.alive, now)
                 self.note(f"{info.owner} {'joined' if item.alive else 'LEFT'}",
                           logging.INFO if item.alive else logging.WARNING)
+            return
+        owner = self.keys.parse(item.key)
+        if owner is not None and owner.owner not in self.roster:
+            self.refused += 1  # Health: refused.not_in_roster
             return
         if item.message is None:
             self.log.write("local/rejected", {"key": item.key, "error": item.error or "",
@@ -251,7 +260,8 @@ class BaseStation:
         counters, peers = self.peers.health(int(now * 1e9))
         insecure = bool(self.security and self.security.insecure)
         msg = Health(process="base", role="base", time=now,
-                     counters={**self.inbox.counters(), **counters, **self.auth_counters},
+                     counters={**self.inbox.counters(), **counters, **self.auth_counters,
+                               "refused.not_in_roster": self.refused},
                      peers=peers, insecure=insecure)
         with contextlib.suppress(Exception):  # telemetry: the next one follows in 1 s
             self.log.write(self.keys.health("base"), self.health_pub.put(msg))
@@ -324,7 +334,9 @@ def run(args: argparse.Namespace) -> int:
         if web is not None:
             web.close()
         return 2
-    with mesh_cm as mesh, LogWriter(run_dir / "base.mcap", metadata=meta) as log:
+    # under pfleet loopback a restarted base station continues its log (protocol.shell)
+    append = os.environ.get("PFLEET_LOG_APPEND") == "1"
+    with mesh_cm as mesh, LogWriter(run_dir / "base.mcap", metadata=meta, append=append) as log:
         inbox = Inbox(keep_rejected=True)
         mesh.declare_token(keys.liveliness("base", "base"))
         mesh.subscribe(keys.everything(), inbox)

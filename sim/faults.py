@@ -188,7 +188,10 @@ class FaultInjector:
             tmp.write_text(f"{off!r}\n")
             os.replace(tmp, p)  # the process reads it whole or not at all
         elif f.kind == "restart-base":
-            self.restart("base")
+            self.restart("base")  # blocks until the old one is gone and the new one spawned
+            import time
+
+            row["end"] = time.time()  # recovery counts from the new process's start
         elif f.kind == "disk":
             targets = self.names if name == "all" else [name]
             pids = [self.pid(n) for n in targets]

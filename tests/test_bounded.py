@@ -73,19 +73,22 @@ def test_the_base_station_refuses_ids_outside_the_mission_roster(tmp_path):
     from basestation.mission import load
     from protocol import Keys
     from protocol.codec import encode
-    from protocol.inbox import Received
+    from protocol.inbox import Inbox, Received
+    from protocol.log import LogWriter, scan_log
     from protocol.samples import examples
 
     m = load(Path(__file__).resolve().parents[1] / "sim" / "missions" / "mission1.toml")
-    base = BaseStation(m, Keys("pfleet"), {}, tmp_path, "none", 1.0)
-    state = next(x for x in examples() if x.TYPE == "vehicle_state")
-    for i in range(500):  # a flood of made-up ids
-        msg = type(state)(**{**vars(state), "vehicle": f"x{i}"})
-        base.handle(Received(f"pfleet/x{i}/state", encode(msg), msg, 0), 0.0)
-    assert base.counters.get("refused.not_in_roster") == 500 and base.monitor.states == {}
-    ok = type(state)(**{**vars(state), "vehicle": "a1"})
-    base.handle(Received("pfleet/a1/state", encode(ok), ok, 0), 0.0)
-    assert set(base.monitor.states) == {"a1"}
+    with LogWriter(tmp_path / "base.mcap") as log:
+        base = BaseStation(m, None, log, Keys("pfleet"), Inbox(), 0.0, "none", 1.0)
+        state = next(x for x in examples() if x.TYPE == "vehicle_state")
+        for i in range(500):  # a flood of made-up ids
+            msg = type(state)(**{**vars(state), "vehicle": f"x{i}"})
+            base.handle(Received(f"pfleet/x{i}/state", encode(msg), msg, 0), 0.0)
+        assert base.refused == 500 and base.monitor.states == {}
+        ok = type(state)(**{**vars(state), "vehicle": "a1"})
+        base.handle(Received("pfleet/a1/state", encode(ok), ok, 0), 0.0)
+        assert set(base.monitor.states) == {"a1"}
+    assert set(scan_log(tmp_path / "base.mcap").topics) == {"pfleet/a1/state"}
 
 
 def test_restart_policy_backs_off_like_the_units_and_gives_up_on_a_crash_loop():

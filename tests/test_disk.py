@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -167,7 +168,8 @@ def test_an_agent_started_on_a_full_disk_runs_without_a_log_and_says_so(tmp_path
         s.bind(("127.0.0.1", 0))
         mport = s.getsockname()[1]
     cfg = tmp_path / "a1.toml"
-    cfg.write_text(_config("a1", {"a1": ports[0]}, mport, full_disk / "run"))
+    text = _config("a1", {"a1": ports[0]}, mport, full_disk / "run", tmp_path / "keys")
+    cfg.write_text(re.sub(r"keys_dir = .*", "insecure = true", text))  # plain TCP probe
     p = subprocess.Popen([sys.executable, "-m", "pfleet_cli", "agent", "--config", str(cfg)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

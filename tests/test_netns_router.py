@@ -46,7 +46,8 @@ RECOVER_S = 10.0  # Zenoh's client reconnect (measured ~1 s on loopback) + our 0
 def _config(vid: str, router: str, run_dir: Path) -> str:
     """tests/test_agent_live's agent config, in Zenoh client mode through the router only
     (the vehicle sim on the host's own 127.0.0.1:14550)."""
-    text = _live_config(vid, {vid: 0}, 14550, run_dir)
+    text = _live_config(vid, {vid: 0}, 14550, run_dir, run_dir / "keys")
+    text = re.sub(r"keys_dir = .*", "insecure = true", text)  # the router is plain TCP
     text = re.sub(r"\[zenoh\]\n(?:[a-z_]+ = .*\n)+", f'[zenoh]\nmode = "client"\nconnect = '
                   f'["{router}"]\nmulticast_scouting = false\n', text)
     assert 'mode = "client"' in text

@@ -21,17 +21,21 @@ demo-offline: $(STAMP)
 
 test: $(STAMP) lab-deps
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
-# The network-namespace outage tests cut links with nftables: install it where we can
-# (root with apt-get); elsewhere those tests skip and say why.
+# What some tests need beyond pip, installed where we can (root with apt-get): nftables
+# for the netns outage tests, Debian's chromium for the web view's browser test. Without
+# them those tests skip and say why.
 lab-deps:
-	@if [ "$$(id -u)" = 0 ] && ! command -v nft >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then \
-	  echo "lab-deps: installing nftables for the netns outage tests"; \
-	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q nftables >/dev/null 2>&1 || \
-	  { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q nftables >/dev/null 2>&1; } || \
-	  echo "lab-deps: could not install nftables; the netns outage tests will skip"; \
-	fi
+	@for need in nft:nftables chromium:chromium; do \
+	  cmd=$${need%%:*}; pkg=$${need##*:}; \
+	  if [ "$$(id -u)" = 0 ] && ! command -v $$cmd >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then \
+	    echo "lab-deps: installing $$pkg (apt-get)"; \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$pkg >/dev/null 2>&1 || \
+	    { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$pkg >/dev/null 2>&1; } || \
+	    echo "lab-deps: could not install $$pkg; the tests that need it will skip"; \
+	  fi; \
+	done
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

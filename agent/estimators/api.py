@@ -28,8 +28,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-#: The three filters of the paper, by the names configs and keys use.
-FILTER_KINDS = ("pf", "pf-spread", "bayes")
+#: The three filters of the paper, by the names configs and keys use, then pfleet's own
+#: ``pf-fused`` (bearing exchange, docs/estimators.md "pf-fused").
+FILTER_KINDS = ("pf", "pf-spread", "bayes", "pf-fused")
 
 
 class EstimatorInputError(ValueError):
@@ -70,6 +71,21 @@ class Estimate:
     dropout: bool  # whether the estimator is in dropout mode
 
 
+@dataclass(frozen=True)
+class BearingBatch:
+    """``pf-fused``'s consensus payload: bearings its sender applied, numbered per sender.
+
+    ``seq`` (N,) int: the sender's bearing numbers (0, 1, ... in the order it applied
+    them); ``age`` (N,) float: seconds between applying each bearing and making this
+    batch; ``obs`` (N, 4) float: ``east, north`` (m, where it was taken), ``bearing``
+    (global, rad), ``sigma`` (rad).
+    """
+
+    seq: np.ndarray
+    age: np.ndarray
+    obs: np.ndarray
+
+
 class Estimator(Protocol):
     """One filter of one agent."""
 
@@ -92,9 +108,10 @@ class Estimator(Protocol):
         ``sigma`` (rad) overrides the filter's bearing noise for this measurement.
         """
 
-    def consensus_payload(self) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    def consensus_payload(self) -> np.ndarray | tuple[np.ndarray, np.ndarray] | BearingBatch:
         """What to gossip: PF -> (M_j, 2) float32 positions; Bayes -> (tile indices
-        uint32 (K,), probabilities float32 (K,)), see docs/estimators.md."""
+        uint32 (K,), probabilities float32 (K,)); pf-fused -> a :class:`BearingBatch`;
+        see docs/estimators.md."""
 
     def apply_consensus(self, sender: str, payload) -> None:
         """Fuse a neighbour's payload (the paper's consensus update).

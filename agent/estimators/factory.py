@@ -12,15 +12,20 @@ all kinds
 ``r_max_factor``   4.0                ``r_max = r_max_factor * v_max * dt`` if ``r_max`` is None
 ``r_max``          None (-> 0.8 m)    per-step maximum random-walk displacement, eq. (2)
 ``tile_side``      1.0                hexagon side (m) of the Bayes grid / tiled estimate
-"pf", "pf-spread"
+"pf", "pf-spread", "pf-fused"
 ``M``              2000               particles (live default)
-``M_j``            100                particles sent per consensus message
+``M_j``            100                particles sent per consensus message (pf-fused: its
+                                      message fits in the bytes of that many particles)
 ``resampling``     "multinomial"      "multinomial" (paper) or "systematic"
 "pf-spread" only
 ``spread_f``       "exp"              f(lambda): "exp" 1-exp(-l/l0), "linear" min(1,l/l0), "const" 1
 ``spread_lambda0`` 50.0               lambda_0 (m^2) of f
 ``spread_ends``    "pad"              outer Voronoi edges: "pad" or "mirror"
 ``spread_pad``     None (-> r_max)    "pad" distance (m) beyond the end particles
+"pf-fused" only
+``history_s``      20.0               s of bearings resent and of snapshots kept for replay
+``bearings_per_msg`` None             bearings per message; None -> (8 M_j - 72) // 24
+                                      (30 for M_j = 100: no more bytes than pf's message)
 "bayes" only
 ``fusion``         "product"          "product" (paper) or "channel" (divides out common info)
 ``diffusion``      None               per-step diffusion coefficient a; None -> r_max^2/(54 s^2)
@@ -37,6 +42,7 @@ import numpy as np
 
 from .api import FILTER_KINDS, Area, Estimator
 from .bayes import FUSIONS, HexBayesFilter
+from .fused import FusedParticleFilter
 from .motion import R_MAX_FACTOR, default_r_max
 from .pf import ParticleFilter
 from .resample import RESAMPLING_METHODS
@@ -50,6 +56,7 @@ PF_DEFAULTS: dict[str, Any] = {"M": 2000, "M_j": 100, "resampling": "multinomial
 SPREAD_DEFAULTS: dict[str, Any] = {
     "spread_f": "exp", "spread_lambda0": 50.0, "spread_ends": "pad", "spread_pad": None,
 }
+FUSED_DEFAULTS: dict[str, Any] = {"history_s": 20.0, "bearings_per_msg": None}
 BAYES_DEFAULTS: dict[str, Any] = {
     "fusion": "product", "diffusion": None, "sparsify_rel": 1e-6, "floor": 1e-300,
 }
@@ -58,9 +65,9 @@ _CHOICES = {
     "resampling": RESAMPLING_METHODS, "spread_f": SPREAD_FUNCTIONS, "spread_ends": SPREAD_ENDS,
     "fusion": FUSIONS,
 }
-_INTS = {"M", "M_j"}
+_INTS = {"M", "M_j", "bearings_per_msg"}
 _POSITIVE = {"sigma_deg", "v_max", "dt", "r_max_factor", "r_max", "tile_side", "M", "M_j",
-             "spread_lambda0", "floor"}
+             "spread_lambda0", "floor", "history_s", "bearings_per_msg"}
 _NONNEGATIVE = {"spread_pad", "diffusion", "sparsify_rel"}
 
 
@@ -73,10 +80,12 @@ def defaults(kind: str) -> dict[str, Any]:
     if kind not in FILTER_KINDS:
         raise EstimatorConfigError(f"unknown estimator kind {kind!r}; one of {FILTER_KINDS}")
     d = dict(COMMON_DEFAULTS)
-    if kind in ("pf", "pf-spread"):
+    if kind in ("pf", "pf-spread", "pf-fused"):
         d |= PF_DEFAULTS
     if kind == "pf-spread":
         d |= SPREAD_DEFAULTS
+    if kind == "pf-fused":
+        d |= FUSED_DEFAULTS
     if kind == "bayes":
         d |= BAYES_DEFAULTS
     return d
@@ -112,13 +121,22 @@ def resolve_params(kind: str, params: dict | None) -> dict[str, Any]:
         p[key] = value
     if p["r_max"] is None:
         p["r_max"] = default_r_max(p["v_max"], p["dt"], p["r_max_factor"])
+    if kind == "pf-fused" and p["bearings_per_msg"] is None:
+        p["bearings_per_msg"] = fused_bearings_per_msg(int(p["M_j"]))
     return p
+
+
+def fused_bearings_per_msg(m_j: int) -> int:
+    """Bearings of a pf-fused message that fit in the bytes of a ParticleSubset of
+    ``m_j`` particles: 8 B per particle against 24 B per bearing, less the 72 B of the
+    two extra array headers (protocol/README.md); at least 1."""
+    return max(1, (8 * m_j - 72) // 24)
 
 
 def make_estimator(
     kind: str, params: dict | None, area: Area, rng: np.random.Generator
 ) -> Estimator:
-    """Build a filter of ``kind`` ("pf", "pf-spread", "bayes") over ``area``.
+    """Build a filter of ``kind`` ("pf", "pf-spread", "bayes", "pf-fused") over ``area``.
 
     ``params`` overrides the defaults in this module's table; ``rng`` is the filter's
     only source of randomness (seed it for replayable runs).
@@ -137,6 +155,12 @@ def make_estimator(
             area, rng, sigma=sigma, r_max=p["r_max"], tile_side=p["tile_side"],
             diffusion=p["diffusion"], fusion=p["fusion"], sparsify_rel=p["sparsify_rel"],
             floor=p["floor"],
+        )
+    if kind == "pf-fused":
+        return FusedParticleFilter(
+            area, rng, M=int(p["M"]), sigma=sigma, r_max=p["r_max"], dt=p["dt"],
+            resampling=p["resampling"], tile_side=p["tile_side"], history_s=p["history_s"],
+            bearings_per_msg=int(p["bearings_per_msg"]),
         )
     extra = {k: p[k] for k in SPREAD_DEFAULTS} if kind == "pf-spread" else {}
     return ParticleFilter(

@@ -1,0 +1,277 @@
+"""``pf-fused``: a particle filter whose consensus exchanges bearings, each applied once.
+
+The paper's consensus is a linear pool (resample own + received particles, in
+expectation ``p = (p_i + p_j) / 2``): it never counts information twice, but a cloud at
+the wrong range along the agent's own line of bearing keeps a likelihood near 1 and is
+only diluted away, round by round. Multiplying densities (the Bayes grid) localises at
+once but counts the shared information again at every exchange. ``pf-fused`` gossips
+the *measurements* instead (DESIGN.md, "Fusion without double counting", candidate b):
+every agent numbers the bearings it applies (``seq`` = 0, 1, ... per agent) and every
+receiver applies each ``(sender, seq)`` exactly once, at the step it was taken, so with
+nothing lost the filter is the centralised one (all agents' bearings in one filter).
+
+Equations (step ``k``, ``dt`` s per step, bearings ``z = (a, theta, sigma)`` taken at
+agent position ``a``):
+
+* prediction, eqs. (1)-(2) of the paper: ``p <- p + r [cos beta, sin beta]``,
+  ``r ~ U[0, r_max]``, ``beta ~ U[-pi, pi]``;
+* measurement: all bearings ``Z_k`` of step ``k`` (own and received) weight the cloud
+  together, ``w_m ∝ prod_{z in Z_k} N(theta; atan2(p_m - a), sigma^2)``, then resample M;
+* consensus, out-of-sequence measurements by reprocessing: a received bearing of step
+  ``k_b < k`` (``k_b = k - 1 - round(age / dt)``, the message's one-step transit included)
+  rewinds the cloud to its snapshot at the end of step ``k_b - 1`` and replays steps
+  ``k_b .. k`` (prediction + the bearings of each step), so the result is the filter that
+  had every bearing at its own step. Snapshots are kept for ``history_s``; an older
+  bearing is refused (counted in ``stale_bearings``).
+
+No double counting: the state is a function of the *set* of bearings applied, a
+duplicate ``(sender, seq)`` is dropped before it touches the state, and nothing but
+bearings crosses the link, so two agents exchanging with their sensors off exchange
+nothing and their clouds only diffuse. After a dropout the sender's resends (below)
+deliver the bearings missed during it, which are replayed in time order.
+
+Gossip (:meth:`consensus_payload`, a :class:`~agent.estimators.api.BearingBatch`): at
+most ``bearings_per_msg`` own bearings: first those not sent before (newest first),
+then older ones of the last ``history_s`` seconds in a cycle from newest to oldest, so
+a receiver that lost messages gets every bearing of the window again within
+``history / (bearings_per_msg - new per message)`` messages, without acknowledgements.
+Each bearing costs 24 bytes on the wire (protocol/README.md); the default 30 keeps
+the message under ``pf``'s ParticleSubset of 100 particles.
+
+Limits: bearings are not relayed (each agent must hear every other one directly, a
+full mesh, as in the paper's two-agent tests); a sender that restarts numbers from 0
+again and its first ``history_s`` of bearings are taken for duplicates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._validate import _as_float_array, as_point, as_positive
+from .api import Area, BearingBatch, Estimate, EstimatorInputError
+from .likelihood import bearing_log_likelihood, normalise_log_weights
+from .motion import random_walk
+from .pf import bearing_input, check_sender
+from .resample import resample
+from .tiled import tiled_mean
+
+#: most bearings accepted in one received batch (a sanity bound against a faulty sender)
+MAX_BATCH = 10_000
+
+
+def as_bearing_batch(payload, plausible: tuple[np.ndarray, np.ndarray]) -> BearingBatch:
+    """Validate a received batch: (N,) sequence numbers (unique, >= 0), (N,) ages >= 0,
+    (N, 4) finite ``east, north, bearing, sigma`` with ``sigma > 0`` and the position
+    inside ``plausible`` (lo, hi). N = 0 is a valid (empty) batch."""
+    if not isinstance(payload, BearingBatch):
+        raise EstimatorInputError(
+            f"pf-fused payload: expected a BearingBatch, got {type(payload).__name__}")
+    seq = _as_float_array(payload.seq, "bearing seq")
+    age = _as_float_array(payload.age, "bearing age")
+    obs = _as_float_array(payload.obs, "bearings")
+    n = seq.shape[0] if seq.ndim == 1 else -1
+    if seq.ndim != 1 or age.shape != (n,) or obs.shape != (n, 4):
+        raise EstimatorInputError(
+            f"bearing batch: expected seq (N,), age (N,), bearings (N, 4); got "
+            f"{seq.shape}, {age.shape}, {obs.shape}")
+    if n > MAX_BATCH:
+        raise EstimatorInputError(f"bearing batch: {n} bearings > {MAX_BATCH}")
+    if not np.issubdtype(seq.dtype, np.integer) or (n and int(seq.min()) < 0):
+        raise EstimatorInputError("bearing seq: expected integers >= 0")
+    seq = seq.astype(np.int64)
+    if np.unique(seq).size != n:
+        raise EstimatorInputError("bearing seq: duplicates")
+    age, obs = age.astype(np.float64), obs.astype(np.float64)
+    if not (np.all(np.isfinite(age)) and np.all(np.isfinite(obs))):
+        raise EstimatorInputError("bearing batch: NaN/inf")
+    if n and (age.min() < 0 or obs[:, 3].min() <= 0):
+        raise EstimatorInputError("bearing batch: ages must be >= 0 and sigmas > 0")
+    lo, hi = plausible
+    if n and not (np.all(obs[:, :2] >= lo) and np.all(obs[:, :2] <= hi)):
+        raise EstimatorInputError("bearing batch: an agent position outside the plausible "
+                                  "region (search area grown by its diagonal)")
+    return BearingBatch(seq, age, obs)
+
+
+class FusedParticleFilter:
+    """``kind`` "pf-fused". Build through ``make_estimator``."""
+
+    kind = "pf-fused"
+
+    def __init__(
+        self,
+        area: Area,
+        rng: np.random.Generator,
+        *,
+        M: int = 2000,
+        sigma: float = np.radians(2.0),
+        r_max: float = 0.8,
+        dt: float = 0.1,
+        resampling: str = "multinomial",
+        tile_side: float = 1.0,
+        history_s: float = 20.0,
+        bearings_per_msg: int = 30,
+    ) -> None:
+        self.area, self.rng = area, rng
+        self.M, self.sigma, self.r_max, self.dt = int(M), float(sigma), float(r_max), float(dt)
+        self.resampling, self.tile_side = resampling, float(tile_side)
+        self.history = max(2, int(round(history_s / dt)))  # steps of snapshots kept
+        self.bearings_per_msg = int(bearings_per_msg)
+        self._origin = (area.xmin, area.ymin)
+        margin = float(np.hypot(area.xmax - area.xmin, area.ymax - area.ymin))
+        self._plausible = (np.array([area.xmin - margin, area.ymin - margin]),
+                           np.array([area.xmax + margin, area.ymax + margin]))
+        lo, hi = np.array([area.xmin, area.ymin]), np.array([area.xmax, area.ymax])
+        self._p = (lo + (hi - lo) * rng.random((self.M, 2))).astype(np.float32)
+        self._k = 0  # steps (predict calls) so far: the filter's only clock
+        self._snaps = np.empty((self.history, self.M, 2), dtype=np.float32)  # end of step k
+        self._applied: dict[int, list[tuple[float, float, float, float]]] = {}  # k -> bearings
+        self._own: list[tuple[int, int, float, float, float, float]] = []  # seq, k, x, y, th, s
+        self._next_seq = 0
+        self._last_sent = -1  # newest own seq already gossiped
+        self._cursor: int | None = None  # resend cycle: continue below this seq
+        self._seen: dict[str, dict[int, int]] = {}  # sender -> {seq: step}
+        self._dropout = False
+        self.underflow_recoveries = 0
+        self.stale_bearings = 0  # received bearings older than the snapshot window
+        self.replayed_steps = 0  # steps reprocessed for out-of-sequence bearings
+
+    # -- helpers --------------------------------------------------------------------
+    def _weigh(self, p: np.ndarray, obs) -> np.ndarray:
+        """Joint likelihood of the bearings ``obs`` [(x, y, theta, sigma)], resample M."""
+        ll = np.zeros(p.shape[0])
+        for x, y, th, s in obs:  # a few bearings per step; each term vectorised
+            ll += bearing_log_likelihood(p, np.array([x, y]), th, s)
+        w, underflow = normalise_log_weights(ll)
+        self.underflow_recoveries += int(underflow)
+        return resample(p, w, self.M, self.rng, self.resampling)
+
+    def _prune(self) -> None:
+        old = self._k - self.history
+        for k in [k for k in self._applied if k < old]:
+            del self._applied[k]
+        cut = 0
+        while cut < len(self._own) and self._own[cut][1] < old:
+            cut += 1
+        del self._own[:cut]
+        for seen in self._seen.values():
+            for s in [s for s, k in seen.items() if k < old - 10]:
+                del seen[s]
+
+    def _replay_from(self, k0: int) -> None:
+        """Reprocess steps ``k0 .. k`` from the snapshot at the end of step ``k0 - 1``."""
+        h = self.history
+        p = self._snaps[(k0 - 1) % h].copy()
+        for k in range(k0, self._k + 1):  # a recursion over time steps, not particles
+            random_walk(p, self.r_max, self.rng)
+            obs = self._applied.get(k)
+            if obs:
+                p = self._weigh(p, obs)
+            if k < self._k:
+                self._snaps[k % h] = p
+        self.replayed_steps += self._k - k0 + 1
+        self._p = p
+
+    # -- contract -------------------------------------------------------------------
+    def predict(self, agent_pos: np.ndarray) -> None:
+        """Eqs. (1)-(2) (no spreading); the state at the end of the step is kept."""
+        as_point(agent_pos, "agent_pos")
+        self._snaps[self._k % self.history] = self._p
+        self._k += 1
+        random_walk(self._p, self.r_max, self.rng)
+        if self._k % 10 == 0:
+            self._prune()
+
+    def update_bearing(
+        self,
+        agent_pos: np.ndarray,
+        bearing: float,
+        sigma: float | None = None,
+        heading: float | None = None,
+    ) -> None:
+        """Weight by ``N(theta; theta_hat(p), sigma^2)``, resample M; number it for gossip."""
+        a = as_point(agent_pos, "agent_pos")
+        theta = bearing_input(bearing, heading)
+        s = self.sigma if sigma is None else as_positive(sigma, "sigma")
+        z = (float(a[0]), float(a[1]), float(theta), float(s))
+        self._p = self._weigh(self._p, [z])
+        self._applied.setdefault(self._k, []).append(z)
+        self._own.append((self._next_seq, self._k, *z))
+        self._next_seq += 1
+
+    def consensus_payload(self) -> BearingBatch:
+        """Up to ``bearings_per_msg`` own bearings: unsent ones newest first, then the
+        resend cycle through the window (see the module docstring)."""
+        own, n_max = self._own, self.bearings_per_msg
+        new = [b for b in reversed(own) if b[0] > self._last_sent][:n_max]
+        older = [b for b in reversed(own) if b[0] <= self._last_sent]  # newest first
+        room = n_max - len(new)
+        pick = list(new)
+        if room > 0 and older:
+            if room >= len(older):
+                pick += older
+            else:
+                start = 0
+                if self._cursor is not None:
+                    start = next((i for i, b in enumerate(older) if b[0] < self._cursor), 0)
+                pick += [older[(start + i) % len(older)] for i in range(room)]
+        if pick:  # the cycle goes on below the last bearing sent
+            self._cursor = pick[-1][0]
+        if own:
+            self._last_sent = max(self._last_sent, own[-1][0])
+        if not pick:
+            return BearingBatch(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4)))
+        arr = np.array(pick, dtype=np.float64)
+        return BearingBatch(arr[:, 0].astype(np.int64), (self._k - arr[:, 1]) * self.dt,
+                            arr[:, 2:6].copy())
+
+    def apply_consensus(self, sender: str, payload) -> None:
+        """Apply every bearing of ``payload`` not applied before, each at its own step.
+
+        ``payload``: a :class:`BearingBatch` (checked by :func:`as_bearing_batch`;
+        :class:`EstimatorInputError`, state untouched, if malformed).
+        """
+        check_sender(sender)
+        b = as_bearing_batch(payload, self._plausible)
+        seen = self._seen.setdefault(sender, {})
+        if b.seq.size == 0:
+            return
+        known = np.fromiter(seen.keys(), dtype=np.int64, count=len(seen))
+        new = ~np.isin(b.seq, known)
+        if not new.any():
+            return
+        steps = self._k - 1 - np.rint(b.age / self.dt).astype(np.int64)
+        np.minimum(steps, self._k, out=steps)
+        oldest = max(1, self._k - self.history + 1)  # needs the snapshot of step k_b - 1
+        fresh = new & (steps >= oldest)
+        self.stale_bearings += int(np.count_nonzero(new & ~fresh))
+        for s, k in zip(b.seq[new].tolist(), steps[new].tolist(), strict=True):
+            seen[s] = k
+        if not fresh.any():
+            return
+        idx = np.flatnonzero(fresh)
+        for i in idx[np.lexsort((b.seq[idx], steps[idx]))].tolist():
+            x, y, th, s = b.obs[i].tolist()
+            self._applied.setdefault(int(steps[i]), []).append((x, y, th, s))
+        k0 = int(steps[fresh].min())
+        if k0 == self._k:
+            self._p = self._weigh(self._p, [tuple(r) for r in b.obs[fresh].tolist()])
+        else:
+            self._replay_from(k0)
+
+    def set_dropout(self, active: bool) -> None:
+        self._dropout = bool(active)
+
+    def estimate(self) -> Estimate:
+        p = self._p.astype(np.float64)
+        mean = p.mean(axis=0)
+        d = p - mean
+        return Estimate(mean=mean, cov=(d.T @ d) / p.shape[0],
+                        tiled_mean=tiled_mean(p, self._origin, self.tile_side),
+                        lambda_max=None, spread_scale=0.0, dropout=self._dropout)
+
+    # -- extras -----------------------------------------------------------------------
+    @property
+    def particles(self) -> np.ndarray:
+        """A copy of the current particle set (M, 2) float32."""
+        return self._p.copy()

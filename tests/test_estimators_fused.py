@@ -1,0 +1,216 @@
+"""pf-fused (agent/estimators/fused.py): bearing exchange, each bearing applied once.
+
+Unit tests on the pure estimator, driven like AgentCore drives it (predict, own bearing,
+then the neighbour's payload of the previous step), in mission-1 geometry: agents at
+(0, 0) and (50, 0), target 45 m in front of their baseline, sigma 1.5 deg, 10 Hz steps,
+gossip every 5 steps (2 Hz).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.estimators import Area, EstimatorInputError, make_estimator
+from agent.estimators.api import BearingBatch
+
+AREA = Area(-35.0, 10.0, 85.0, 90.0)
+AGENTS = (np.array([0.0, 0.0]), np.array([50.0, 0.0]))
+SIGMA = np.radians(1.5)
+
+
+def _pair(seed: int = 0, kind: str = "pf-fused", **params):
+    return [make_estimator(kind, {"sigma_deg": 1.5, **params}, AREA,
+                           np.random.default_rng([seed, i])) for i in range(2)]
+
+
+def _run(filters, steps, target, rng, sensors=True, link=lambda k: True, gossip_every=5,
+         start=0):
+    """Drive two filters ``steps`` steps; ``target(k)`` the truth, ``link(k)`` whether
+    messages sent at step k arrive (at step k + 1). Returns the last payloads."""
+    inbox: list[tuple[int, object]] = []
+    for k in range(start, start + steps):
+        for i, f in enumerate(filters):
+            f.predict(AGENTS[i])
+            if sensors:
+                d = target(k) - AGENTS[i]
+                f.update_bearing(AGENTS[i], np.arctan2(d[1], d[0]) + SIGMA * rng.standard_normal())
+            for j, payload in inbox:
+                if j != i:
+                    f.apply_consensus(f"a{j}", payload)
+        inbox = []
+        if k % gossip_every == 0 and link(k):
+            inbox = [(i, f.consensus_payload()) for i, f in enumerate(filters)]
+        elif k % gossip_every == 0:
+            for f in filters:
+                f.consensus_payload()  # sent, lost on the way
+    return inbox
+
+
+def _static(k):
+    return np.array([25.0, 45.0])
+
+
+def _trace(f) -> float:
+    return float(np.trace(f.estimate().cov))
+
+
+#: growth of trace(cov) per step without information: eq. (2) adds r_max^2 / 6 per axis
+DIFFUSION = 2 * 0.8**2 / 6
+
+
+def test_sensors_off_exchanging_for_minutes_never_shrinks_the_covariance():
+    """The double-counting test: 2 minutes of gossip without a bearing must not make
+    either agent more certain. pf-fused only exchanges bearings, and every resend of an
+    old bearing is a duplicate, so the clouds only diffuse: every 10 s the trace must
+    grow by at least half of what eq. (2) adds (100 x 0.213 m^2; the rest is slack for
+    the resampling noise of M = 500 particles, a few %). The Bayes grid's product
+    fails this (next test), so the test can fail."""
+    rng = np.random.default_rng(1)
+    fs = _pair(M=500)
+    _run(fs, 100, _static, rng)  # 10 s with sensors: converged
+    traces = [[_trace(f)] for f in fs]
+    for block in range(12):  # 12 x 10 s = 2 min, sensors off
+        _run(fs, 100, _static, rng, sensors=False, start=100 + 100 * block)
+        for i, f in enumerate(fs):
+            traces[i].append(_trace(f))
+    for tr in traces:
+        assert all(b - a > 0.5 * 100 * DIFFUSION for a, b in zip(tr, tr[1:], strict=False)), tr
+
+
+def test_bayes_product_gains_certainty_from_nothing():
+    """Counter-example: the grid's product counts the shared information again at every
+    exchange; with sensors off its covariance settles where the product's shrinking
+    balances the diffusion (~0.7 m^2 here) instead of growing by 21 m^2 per 10 s."""
+    rng = np.random.default_rng(1)
+    area = Area(0.0, 20.0, 50.0, 70.0)
+    fs = [make_estimator("bayes", {"sigma_deg": 1.5}, area, np.random.default_rng(i))
+          for i in range(2)]
+    _run(fs, 30, _static, rng)
+    before = [_trace(f) for f in fs]
+    _run(fs, 100, _static, rng, sensors=False, start=30)
+    assert all(_trace(f) - b < 0.5 * 100 * DIFFUSION for f, b in zip(fs, before, strict=True))
+
+
+def test_a_duplicate_batch_changes_nothing():
+    rng = np.random.default_rng(2)
+    a, b = _pair(2)
+    _run([a, b], 20, _static, rng)
+    payload = a.consensus_payload()
+    b.predict(AGENTS[1])
+    b.apply_consensus("a0", payload)
+    snap = b.particles
+    b.apply_consensus("a0", payload)  # the same bearings again: no-op, no randomness used
+    np.testing.assert_array_equal(b.particles, snap)
+
+
+def test_equals_the_centralised_filter_when_nothing_is_lost():
+    """Two agents exchanging vs one filter given both agents' bearings at their steps:
+    the same posterior up to Monte-Carlo noise. With M = 2000 the mean of a cloud of
+    ~0.5 m std has ~0.02 m sampling noise; resampling adds a random-walk of the cloud
+    that is larger (~0.2 m seen), so 0.6 m on the means and 35 % on the traces."""
+    rng = np.random.default_rng(3)
+    fs = _pair(3)
+    cent = make_estimator("pf", {"sigma_deg": 1.5}, AREA, np.random.default_rng(99))
+    target = _static
+    inbox = []
+    for k in range(151):
+        zs = []
+        for i, f in enumerate(fs):
+            f.predict(AGENTS[i])
+            d = target(k) - AGENTS[i]
+            z = np.arctan2(d[1], d[0]) + SIGMA * rng.standard_normal()
+            zs.append(z)
+            f.update_bearing(AGENTS[i], z)
+            for j, payload in inbox:
+                if j != i:
+                    f.apply_consensus(f"a{j}", payload)
+        cent.predict(AGENTS[0])
+        for i, z in enumerate(zs):
+            cent.update_bearing(AGENTS[i], z)
+        inbox = [(i, f.consensus_payload()) for i, f in enumerate(fs)] if k % 5 == 0 else []
+    for i, f in enumerate(fs):  # one more step, no bearings: the last gossip arrives
+        f.predict(AGENTS[i])
+        for j, payload in inbox:
+            if j != i:
+                f.apply_consensus(f"a{j}", payload)
+    cent.predict(AGENTS[0])
+    c = cent.estimate()
+    for f in fs:
+        e = f.estimate()
+        assert np.linalg.norm(e.mean - c.mean) < 0.6
+        assert abs(np.trace(e.cov) / np.trace(c.cov) - 1) < 0.35
+        assert np.linalg.norm(e.mean - target(0)) < 1.5
+
+
+def test_bearings_missed_in_a_dropout_are_replayed_once_each():
+    """After a 10 s dropout the sender's resend cycle delivers every bearing of its
+    window (20 s): within history / (30 - 5) = 8 messages, 4 s at 2 Hz."""
+    rng = np.random.default_rng(4)
+    fs = _pair(4)
+    _run(fs, 50, _static, rng)
+    _run(fs, 100, _static, rng, link=lambda k: False, start=50)  # dropout 5..15 s
+    _run(fs, 60, _static, rng, start=150)  # 6 s of gossip again
+    a, b = fs
+    got = set(b._seen["a0"])
+    sent = {s for s, *_ in a._own if s <= a._last_sent}  # a0's window, but the 4 newest
+    assert sent <= got  # every bearing of a0's window sent so far reached a1
+    assert got == set(range(a._last_sent + 1))  # and every older one, before the dropout
+    assert b.stale_bearings == 0 and b.replayed_steps > 100
+    assert np.linalg.norm(b.estimate().mean - _static(0)) < 1.5
+
+
+def test_gossip_carries_the_newest_bearings_first_and_at_most_the_budget():
+    rng = np.random.default_rng(5)
+    (a,) = _pair(5)[:1]
+    for _ in range(60):
+        a.predict(AGENTS[0])
+        a.update_bearing(AGENTS[0], 1.0 + 0.01 * rng.standard_normal())
+    p = a.consensus_payload()
+    assert p.seq.size == a.bearings_per_msg == 30
+    np.testing.assert_array_equal(p.seq, np.arange(59, 29, -1))
+    np.testing.assert_allclose(p.age, np.arange(30) * 0.1, atol=1e-9)
+    for _ in range(5):
+        a.predict(AGENTS[0])
+        a.update_bearing(AGENTS[0], 1.0)
+    q = a.consensus_payload()  # 5 new ones, then the resend cycle below the cursor
+    np.testing.assert_array_equal(q.seq[:5], np.arange(64, 59, -1))
+    assert set(q.seq[5:].tolist()) <= set(range(60))
+    assert q.seq[5] < 30  # the cycle continues where the last message stopped
+
+
+@pytest.mark.parametrize("payload", [
+    np.zeros((10, 2)),
+    BearingBatch(np.array([0, 0]), np.zeros(2), np.tile([0.0, 0.0, 1.0, 0.02], (2, 1))),
+    BearingBatch(np.array([0]), np.array([-1.0]), np.array([[0.0, 0.0, 1.0, 0.02]])),
+    BearingBatch(np.array([0]), np.zeros(1), np.array([[0.0, 0.0, np.nan, 0.02]])),
+    BearingBatch(np.array([0]), np.zeros(1), np.array([[0.0, 0.0, 1.0, 0.0]])),
+    BearingBatch(np.array([0]), np.zeros(1), np.array([[1e6, 0.0, 1.0, 0.02]])),
+    BearingBatch(np.array([0.5]), np.zeros(1), np.array([[0.0, 0.0, 1.0, 0.02]])),
+    BearingBatch(np.array([0]), np.zeros(2), np.array([[0.0, 0.0, 1.0, 0.02]])),
+])
+def test_malformed_payloads_are_refused_untouched(payload):
+    (f,) = _pair(6)[:1]
+    f.predict(AGENTS[0])
+    before = f.particles
+    with pytest.raises(EstimatorInputError):
+        f.apply_consensus("a1", payload)
+    np.testing.assert_array_equal(f.particles, before)
+    assert f._seen.get("a1", {}) == {}
+
+
+def test_pf_refuses_a_bearing_batch():
+    pf = make_estimator("pf", {}, AREA, np.random.default_rng(0))
+    with pytest.raises(EstimatorInputError):
+        pf.apply_consensus("a1", BearingBatch(np.zeros(0, int), np.zeros(0), np.zeros((0, 4))))
+
+
+def test_too_old_bearings_are_counted_not_applied():
+    (f,) = _pair(7, history_s=2.0)[:1]
+    for _ in range(50):
+        f.predict(AGENTS[0])
+    before = f.particles
+    f.apply_consensus("a1", BearingBatch(np.array([0]), np.array([3.0]),
+                                         np.array([[50.0, 0.0, 2.0, 0.03]])))
+    assert f.stale_bearings == 1
+    np.testing.assert_array_equal(f.particles, before)

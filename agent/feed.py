@@ -14,6 +14,7 @@ topic                                  message             core call
                                                            ``on_target_truth`` if role
                                                            ``target``)
 ``P/{other}/filter/{f}/particles``     ParticleSubset      ``on_consensus(t, other, f, xy)``
+                                                           (pf-fused: a BearingBatch)
 ``P/{other}/filter/{f}/tiles``         TileMessage         ``on_consensus(t, other, f,
                                                            (indices, probs))``
 ``P/{self|all}/cmd/link``              LinkCommand         ``on_link_spec`` / ``clear_links``
@@ -37,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from agent.core import AgentCore, ConsensusVerdict
+from agent.estimators.api import BearingBatch
 from protocol.keys import Keys
 from protocol.messages import (
     Bearing,
@@ -75,6 +77,9 @@ class Fed:
 
 def consensus_payload(msg: ParticleSubset | TileMessage) -> Any:
     """The estimator payload carried by a gossip message."""
+    if isinstance(msg, ParticleSubset) and msg.bearings is not None:  # pf-fused
+        b = np.asarray(msg.bearings, dtype=np.float64)
+        return BearingBatch(np.asarray(msg.bearing_seq, dtype=np.int64), b[:, 0], b[:, 1:])
     if isinstance(msg, ParticleSubset):
         return np.asarray(msg.particles, dtype=np.float64)
     return (np.asarray(msg.indices, dtype=np.int64), np.asarray(msg.probs, dtype=np.float64))

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from agent.core import AgentCore, StepOutput
+from agent.estimators.api import BearingBatch
 from protocol.keys import Keys
 from protocol.messages import Bearing, Estimate, Message, ParticleSubset, TileMessage
 
@@ -29,6 +30,10 @@ def gossip_message(est: Any, sender: str, key: str, t: float, payload: Any) -> M
             grid.shape, np.asarray(idx, dtype="<u4"), np.asarray(probs, dtype="<f4"),
             default_prob=rest / n_rest if n_rest > 0 else 0.0,
         )
+    if isinstance(payload, BearingBatch):  # pf-fused: bearings, no particles
+        rows = np.column_stack((payload.age, payload.obs)).astype("<f4").reshape(-1, 5)
+        return ParticleSubset(sender, key, t, np.zeros((0, 2), "<f4"), int(est.M),
+                              np.asarray(payload.seq, dtype="<u4"), rows)
     total = int(getattr(est, "M", len(payload)))
     particles = np.asarray(payload, dtype="<f4")
     return ParticleSubset(sender, key, t, particles, max(total, len(particles)))

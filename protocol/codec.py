@@ -73,6 +73,8 @@ def to_wire(msg: Message) -> dict[str, Any]:
     for f in _FIELDS[type(msg)]:
         v = getattr(msg, f.name)
         dt = f.metadata.get("bulk")
+        if dt and v is None:  # an optional bulk field not set: absent from the wire
+            continue
         out[f.name] = _array_to_wire(v, dt) if dt else _value_to_wire(v)
     return out
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 #: Most particles in one ParticleSubset.
 MAX_PARTICLES = 200_000
+#: Most bearings in one ParticleSubset (pf-fused's gossip).
+MAX_BEARINGS = 10_000
 #: Most tiles listed in one TileMessage.
 MAX_TILES = 1_000_000
 #: Most tiles in a TileMessage's grid (rows * cols).

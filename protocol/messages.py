@@ -22,7 +22,7 @@ import numpy as np
 
 from . import _check as c
 from .errors import MessageError
-from .limits import MAX_GRID_TILES, MAX_PARTICLES, MAX_TILES, MAX_WAYPOINTS
+from .limits import MAX_BEARINGS, MAX_GRID_TILES, MAX_PARTICLES, MAX_TILES, MAX_WAYPOINTS
 from .linkspec import validate_link_spec
 
 #: Roles a process announces (vehicle state, health, liveliness).
@@ -152,7 +152,11 @@ class Bearing(Message):
 
 @dataclass(frozen=True, eq=False)
 class ParticleSubset(Message):
-    """A particle filter's gossip: M_j particles drawn uniformly from its M."""
+    """A particle filter's gossip: M_j particles drawn uniformly from its M.
+
+    ``pf-fused`` sends no particles but the bearings it applied (optional fields
+    ``bearing_seq`` / ``bearings``, absent from the wire when None; protocol/README.md).
+    """
 
     TYPE: ClassVar[str] = "particle_subset"
     sender: str
@@ -160,14 +164,33 @@ class ParticleSubset(Message):
     time: float
     particles: np.ndarray = _bulk("<f4")  # (M_j, 2) float32 east/north
     total: int  # M, the sender's particle count (receiver weights M / M_j)
+    #: (N,) uint32: the sender's number of each bearing (0, 1, ... in the order applied)
+    bearing_seq: np.ndarray | None = field(default=None, metadata={"bulk": "<u4"})
+    #: (N, 5) float32: age (s before ``time``), east, north (m), bearing, sigma (rad)
+    bearings: np.ndarray | None = field(default=None, metadata={"bulk": "<f4"})
 
     def __post_init__(self) -> None:
         self._set("sender", c.ident("sender", self.sender))
         self._set("filter", c.ident("filter", self.filter))
         self._set("time", c.real("time", self.time))
-        p = c.bulk_array("particles", self.particles, "<f4", (None, 2), MAX_PARTICLES, 1)
+        has_b = self.bearings is not None or self.bearing_seq is not None
+        p = c.bulk_array("particles", self.particles, "<f4", (None, 2), MAX_PARTICLES,
+                         0 if has_b else 1)
         self._set("particles", p)
         self._set("total", c.integer("total", self.total, lo=p.shape[0]))
+        if has_b:
+            if self.bearings is None or self.bearing_seq is None:
+                raise MessageError("bearing_seq and bearings: both or neither")
+            seq = c.bulk_array("bearing_seq", self.bearing_seq, "<u4", (None,), MAX_BEARINGS)
+            b = c.bulk_array("bearings", self.bearings, "<f4", (None, 5), MAX_BEARINGS)
+            if seq.shape[0] != b.shape[0]:
+                raise MessageError(f"bearing_seq {seq.shape} and bearings {b.shape} differ")
+            if seq.size and np.unique(seq).size != seq.size:
+                raise MessageError("bearing_seq: duplicate")
+            if b.size and (float(b[:, 0].min()) < 0.0 or float(b[:, 4].min()) <= 0.0):
+                raise MessageError("bearings: age must be >= 0 and sigma > 0")
+            self._set("bearing_seq", seq)
+            self._set("bearings", b)
 
 
 @dataclass(frozen=True, eq=False)

@@ -6,7 +6,8 @@ to 15 s, injected every ``--every`` s; see :mod:`sim.evaluation.sweep`). Then, p
 over runs and agents per filter and for both the tiled and the continuous estimate:
 Table I (RMSE, std, max error), Table II (Spearman of error vs singularity score,
 nominal / singular RMSE at s < 0.33), the dropout statistics (mean peak-to-base ratio
-and recovery time per duration, Figs. 6-7), RMSE / sqrt(trace(PCRLB)) and NEES with
+and recovery time per duration, Figs. 6-7: on mission 1 as in the paper, and pooled
+over all runs), RMSE / sqrt(trace(PCRLB)) (pooled and per run) and NEES with
 chi-square bounds during and after dropouts.
 
 Writes ``DIR/report.md``, ``DIR/results.json`` (schema:
@@ -24,13 +25,19 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from sim.evaluation.metrics import BASELINE_WINDOW_S, RECOVERY_FACTOR, SINGULAR_THRESHOLD
+from sim.evaluation.metrics import (
+    BASELINE_WINDOW_S,
+    PEAK_AFTER_S,
+    RECOVERY_FACTOR,
+    RECOVERY_HOLD_S,
+    SINGULAR_THRESHOLD,
+)
 from sim.evaluation.progress import Progress
 from sim.evaluation.sweep import DURATIONS_S, SweepConfig, TaskResult, run_doc, run_task
 from sim.replay import load_run
 
 #: rough relative cost per filter kind (longest tasks first keeps both cores busy)
-_COST = {"pf-spread": 3, "pf": 2, "bayes": 1}
+_COST = {"pf-fused": 4, "pf-spread": 3, "pf": 2, "bayes": 1}
 
 
 def _parse_param(text: str) -> tuple[str, object]:
@@ -148,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         "singular_threshold": SINGULAR_THRESHOLD,
         "baseline_window_s": BASELINE_WINDOW_S,
         "recovery_factor": RECOVERY_FACTOR,
+        "recovery_hold_s": RECOVERY_HOLD_S,
+        "peak_after_s": PEAK_AFTER_S,
         "dropout_durations_s": list(durations),
         "dropout_every_s": args.every,
         "recovery_window_s": args.recovery_window,

@@ -232,9 +232,10 @@ def write_run(run_dir: str | Path, sim: SimRun, mission_file: str | Path,
     """
     import dataclasses
 
+    from agent.publish import gossip_message
     from protocol.keys import Keys
     from protocol.log import LogWriter
-    from protocol.messages import Bearing, Estimate, ParticleSubset, TileMessage
+    from protocol.messages import Bearing, Estimate, TileMessage
     from sim.replay import Replayer, inputs_from_sim
 
     out = Path(run_dir)
@@ -295,9 +296,9 @@ def write_run(run_dir: str | Path, sim: SimRun, mission_file: str | Path,
                     return keys.tiles(sender, fname), TileMessage(
                         sender, fname, t, tuple(g.origin), g.side, g.shape,
                         np.asarray(payload[0], np.uint32), np.asarray(payload[1], np.float32))
-                p = np.asarray(payload, np.float32)
-                return keys.particles(sender, fname), ParticleSubset(
-                    sender, fname, t, p, max(totals.get(fname, 0), p.shape[0]))
+                est = rp.cores[sender].estimator(fname)  # pf, pf-spread, pf-fused
+                return keys.particles(sender, fname), gossip_message(est, sender, fname, t,
+                                                                     payload)
 
             def on_step(agent, step):
                 if not step.ready:
@@ -317,8 +318,6 @@ def write_run(run_dir: str | Path, sim: SimRun, mission_file: str | Path,
             sender_first = {a: next(b for b in sim.agents if b != a) for a in sim.agents}
             rp = Replayer(inputs_from_sim(sim), seed=sim.seed if seed is None else seed,
                           particles=particles, on_step=on_step, on_consensus=on_consensus)
-            totals = {f.name: int(f.params.get("M", 0))
-                      for f in rp.cores[sim.agents[0]].cfg.filters}
             rp.run_until()
     finally:
         for w in writers.values():

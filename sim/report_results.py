@@ -3,7 +3,8 @@
 ``python -m sim.report_results [--work runs/results] [--out docs/results.md]``
 (``make results``): generates missions 1-4 (10 min each, two agents, seed 0,
 ``pfleet generate --inputs-only``) unless already there from the same mission file,
-runs ``pfleet evaluate`` on them (full dropout sweep, three filters, both cores), and
+runs ``pfleet evaluate`` on them (full dropout sweep, the missions' four filters, both
+cores), and
 writes the README's Results section (the paper's Tables I and II beside pfleet's) from
 ``results.json``.
 """
@@ -18,6 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from sim.evaluation.report import dropout_md, nees_md, pcrlb_md, table1_md, table2_md
+
+#: the paper's three filters (its qualitative claims are checked on these only)
+PAPER_FILTERS = ("bayes", "pf", "pf-spread")
 
 COMMAND = "make results"
 RECIPE = (
@@ -65,7 +69,7 @@ def _spreading_sentence(doc: dict) -> str:
 def _claims(doc: dict) -> tuple[list[str], list[str]]:
     """The paper's qualitative findings, each checked on ``doc``: (held, not held)."""
     t2 = doc["table2"]["tiled"]
-    fs = [f for f in ("bayes", "pf", "pf-spread") if f in t2]
+    fs = [f for f in PAPER_FILTERS if f in t2]
     held, failed = [], []
 
     def check(ok: bool, text: str, otherwise: str | None = None) -> None:
@@ -86,7 +90,7 @@ def _claims(doc: dict) -> tuple[list[str], list[str]]:
           "singular RMSE is more than twice the nominal one for every filter",
           "singular RMSE is not more than twice the nominal one for every filter ("
           + ", ".join(f"`{f}` {r:.2f}x" for f, r in ratio.items()) + ")")
-    d = doc.get("dropout", {}).get("tiled", {})
+    d = {f: v for f, v in doc.get("dropout", {}).get("tiled", {}).items() if f in PAPER_FILTERS}
     if d:
         rising = all(all(v[i + 1]["mean_ratio"] > v[i]["mean_ratio"]
                              for i in range(len(v) - 1)) for v in d.values())
@@ -138,7 +142,85 @@ def _differences(doc: dict) -> str:
         "would move only along the well-observed axis while the geometry is singular, and "
         "the singularity would cost nothing (docs/missions.md)."
     )
-    return " ".join(parts) + _spreading_sentence(doc)
+    fused = _fused_sentence(doc)
+    return " ".join(parts) + _spreading_sentence(doc) + (" " + fused if fused else "")
+
+
+def _mean_recovery(doc: dict, f: str, key: str = "dropout") -> float | None:
+    """Mean recovery time (s) over the sweep's durations, tiled estimate."""
+    rows = doc.get(key, {}).get("tiled", {}).get(f, [])
+    v = [r["mean_recovery_s"] for r in rows if r["mean_recovery_s"] is not None]
+    return float(np.mean(v)) if v else None
+
+
+def _longest(doc: dict, f: str, key: str = "dropout") -> dict | None:
+    rows = doc.get(key, {}).get("tiled", {}).get(f, [])
+    return rows[-1] if rows else None
+
+
+def _fused_sentence(doc: dict) -> str:
+    """pf-fused against pf and the grid, from the numbers (empty if it was not run)."""
+    t1, t2 = doc["table1"]["tiled"], doc["table2"]["tiled"]
+    if "pf-fused" not in t1 or "pf" not in t1:
+        return ""
+    fu, pf = t1["pf-fused"], t1["pf"]
+    parts = [
+        f"`pf-fused` (bearing exchange, each bearing applied once; docs/estimators.md) has "
+        f"a pooled RMSE of {fu['rmse']:.2f} m against {pf['rmse']:.2f} m for `pf`, nominal "
+        f"{t2['pf-fused']['nominal_rmse']:.2f} m against {t2['pf']['nominal_rmse']:.2f} m"
+    ]
+    a, b = _longest(doc, "pf-fused"), _longest(doc, "bayes")
+    if a and b and a["mean_recovery_s"] is not None and b["mean_recovery_s"] is not None:
+        parts.append(
+            f"after {a['duration_s']:g} s dropouts ({doc.get('dropout_scope')}) it recovers "
+            f"in {a['mean_recovery_s']:.2f} s on average against {b['mean_recovery_s']:.2f} s "
+            f"for the grid and {_longest(doc, 'pf')['mean_recovery_s']:.2f} s for `pf`, "
+            f"with a peak-to-base ratio of {a['mean_ratio']:.2f} (grid {b['mean_ratio']:.2f}, "
+            f"`pf` {_longest(doc, 'pf')['mean_ratio']:.2f}: during a dropout it is a "
+            "one-agent filter whose baseline is lower, and it keeps no memory of the other "
+            "agent's old particles)")
+    n = doc["nees"]["tiled"].get("pf-fused", {})
+    geo, after = n.get("nominal_geometry", {}), n.get("after", {})
+    if geo.get("mean") is not None and after.get("mean") is not None:
+        parts.append(f"its NEES mean is {geo['mean']:.2f} in nominal geometry and "
+                     f"{after['mean']:.2f} in the 10 s after dropouts")
+    pr = {r["mission"]: r["pcrlb_ratio"] for r in doc["per_run"]
+          if r["filter"] == "pf-fused" and r["estimate"] == "tiled"}
+    if pr:
+        parts.append("RMSE / sqrt(trace PCRLB) per mission " + ", ".join(
+            f"{k}: {v:.2f}" for k, v in sorted(pr.items()) if v is not None))
+    return "; ".join(parts) + "."
+
+
+EVALUATION_CHANGES = (
+    "How the metrics follow the paper: the dropout experiment (Figs. 6-7) is on mission 1 "
+    "only, as in the paper (the sweep over all four missions is kept below as an extra); "
+    "the peak is the largest error over the dropout and the second after it (the error can "
+    "jump when the first consensus arrives); recovery is the first time after the dropout "
+    "from which the error stays at or below 1.1x the baseline for at least 1 s (the first "
+    "single sample below the line biased recovery short). Efficiency (RMSE / sqrt(trace "
+    "PCRLB)) is also given per mission: the pooled ratio hides missions that differ by a "
+    "factor of 4. The PCRLB stands in a Gaussian of the same covariance for the uniform "
+    "random-walk step of eq. (2), which has no finite Fisher information; among all "
+    "step distributions of that covariance the Gaussian gives the largest bound, so the "
+    "bound is not strictly a lower bound for the filters' model (a ratio a little below 1 "
+    "is possible) and is read as a reference scale."
+)
+
+
+def _per_mission_efficiency(doc: dict) -> str:
+    rows = ["| mission | filter | RMSE | RMSE / sqrt(tr PCRLB) | NEES mean |",
+            "|---|---|---:|---:|---:|"]
+    for r in doc["per_run"]:
+        if r["estimate"] != "tiled":
+            continue
+
+        def f(x, nd=2):
+            return "–" if x is None else f"{x:.{nd}f}"
+
+        rows.append(f"| {r['mission']} | `{r['filter']}` | {f(r['rmse'], 3)} | "
+                    f"{f(r.get('pcrlb_ratio'))} | {f(r.get('nees_mean'))} |")
+    return "\n".join(rows)
 
 
 def render(doc: dict) -> str:
@@ -175,13 +257,25 @@ def render(doc: dict) -> str:
         "",
         _differences(doc),
         "",
-        "## Dropout sweep (tiled estimate; Figs. 6-7)",
+        "## What the evaluation does differently from the paper's text, and why",
+        "",
+        EVALUATION_CHANGES,
+        "",
+        f"## Dropout sweep, {doc.get('dropout_scope', 'all runs')} (tiled estimate; Figs. 6-7)",
         "",
         dropout_md(doc, "tiled"),
+        "",
+        "## Dropout sweep, all four missions pooled (not in the paper)",
+        "",
+        dropout_md(doc, "tiled", "dropout_pooled"),
         "",
         "## Not in the paper: efficiency and consistency",
         "",
         pcrlb_md(doc),
+        "",
+        "Per mission (tiled estimate, no dropout):",
+        "",
+        _per_mission_efficiency(doc),
         "",
         "NEES (2 dof) of the tiled estimate against the filter's own covariance; a "
         "consistent filter has mean 2 and 2.5 % of samples above 7.38:",
@@ -210,7 +304,9 @@ def readme_block(doc: dict) -> str:
         "",
         _differences(doc),
         "",
-        "The dropout sweep, PCRLB efficiency and NEES consistency: `docs/results.md`.",
+        "The dropout sweep (mission 1, as in the paper, and all missions pooled), how the "
+        "metrics follow the paper, PCRLB efficiency per mission and NEES consistency: "
+        "`docs/results.md`.",
         "",
         README_END,
     ])

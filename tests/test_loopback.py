@@ -77,7 +77,7 @@ def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
         assert not cfg.zenoh.multicast_scouting and len(cfg.zenoh.connect) == 5
         assert cfg.security.keys_dir == tmp_path / "keys" and not cfg.security.insecure
         if v.role == "agent":
-            assert [f.name for f in cfg.filters] == ["pf", "pf-spread", "bayes"]
+            assert [f.name for f in cfg.filters] == ["pf", "pf-spread", "bayes", "pf-fused"]
             assert cfg.filter("pf").params["M"] == 700
             assert cfg.sensor.sigma_deg == m.agent.sigma_deg
     # the mission copy is the fleet actually run (K = 4, default layout included)

@@ -82,7 +82,7 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
             p.wait()
     assert p.returncode == 0, out + err
     s = json.loads((run / "summary.json").read_text())
-    assert s["outcome"] == "done" and s["sensor"] == "krakensdr" and len(s["rows"]) == 6
+    assert s["outcome"] == "done" and s["sensor"] == "krakensdr" and len(s["rows"]) == 8
     for row in s["rows"]:
         assert row["estimates"] > 100 and row["rmse"] < RMSE_BOUND_M, row
     for a in ("a1", "a2"):

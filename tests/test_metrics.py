@@ -82,6 +82,23 @@ def test_dropout_event_censored_by_horizon_and_zero_recovery():
     assert r0.recovery_time == 0.0 and r0.ratio == pytest.approx(1.0)
 
 
+def test_dropout_recovery_must_hold_for_a_second_and_peak_includes_the_second_after():
+    """The paper's definitions: one sample under 1.1x baseline is not a recovery (the
+    error must stay there for 1 s), and the jump right after the link returns counts
+    towards the peak (dropout + 1 s)."""
+    t = np.round(np.arange(0.0, 30.0, 0.1), 9)
+    err = np.ones_like(t)
+    err[(t >= 10.0) & (t < 15.0)] = 3.0  # the dropout
+    err[(t >= 15.0) & (t < 18.0)] = 2.0  # slow recovery ...
+    err[np.isclose(t, 15.5)] = 1.0  # ... with a single lucky sample
+    err[np.isclose(t, 15.8)] = 6.0  # the jump when the link returns
+    r = m.dropout_event(t, err, m.DropoutEvent(10.0, 5.0))
+    assert r.peak == pytest.approx(6.0)
+    assert r.recovery_time == pytest.approx(3.0, abs=1e-6)  # from t = 18, not 15.5
+    short = m.dropout_event(t, err, m.DropoutEvent(10.0, 5.0), horizon=18.5)
+    assert not short.recovered  # under the line from 18 s, but not for 1 s before 18.5
+
+
 def test_dropout_events_horizon_is_next_start():
     t, err = _series()
     evs = [m.DropoutEvent(16.0, 1.0), m.DropoutEvent(10.0, 5.0)]

@@ -47,7 +47,8 @@ def test_replay_twice_with_the_same_seed_is_identical(run_dir):
     r1 = replay(inputs, seed=7, particles=P)
     r2 = replay(load_run(run_dir), seed=7, particles=P)
     r3 = replay(inputs, seed=8, particles=P)
-    assert set(r1.mean) == {(a, f) for a in ("a1", "a2") for f in ("pf", "pf-spread", "bayes")}
+    assert set(r1.mean) == {(a, f) for a in ("a1", "a2")
+                            for f in ("pf", "pf-spread", "bayes", "pf-fused")}
     for k in r1.mean:
         np.testing.assert_array_equal(r1.mean[k], r2.mean[k])
         np.testing.assert_array_equal(r1.tiled[k], r2.tiled[k])

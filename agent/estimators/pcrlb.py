@@ -3,8 +3,13 @@
 Model: the random walk of eqs. (1)-(2), ``x_{k+1} = x_k + w_k`` (F = I), approximated
 by Gaussian noise of the same covariance ``Q = q I`` with ``q = r_max^2 / 6`` (the
 uniform step has no finite Fisher information of its own, the Gaussian with equal
-covariance is the usual stand-in); bearings ``theta_i = atan2(x - a_i) + v_i``,
-``v_i ~ N(0, sigma^2)``. With F = I and additive noise the recursion is
+covariance is the usual stand-in). Caveat: of all step distributions with covariance
+``Q`` the Gaussian has the *least* Fisher information (``J >= Q^-1``, equality only for
+the Gaussian), so it gives the *largest* bound for that covariance; for the filters'
+actual uniform step the bound is therefore not strictly a lower bound, and RMSE /
+bound a little below 1 is possible. Read it as a reference scale. Bearings
+``theta_i = atan2(x - a_i) + v_i``, ``v_i ~ N(0, sigma^2)``. With F = I and additive
+noise the recursion is
 
     ``J_{k+1} = (Q + J_k^{-1})^{-1} + sum_i u_i u_i^T / (sigma^2 r_i^2)``
 

@@ -17,8 +17,10 @@ Choices the paper leaves open (docs/estimators.md):
   end particle (``e_{-1} = s_0 - (e_0 - s_0)``), which keeps the extent fixed and only
   evens the interior.
 * the scale ``f(lambda_max)`` (``f``): ``"exp"`` (default) ``1 - exp(-lambda / lambda0)``;
-  ``"linear"`` ``min(1, lambda / lambda0)``; ``"const"`` always 1. ``f`` is 0 for two
-  identical point clouds and tends to 1 as the sets disagree.
+  ``"linear"`` ``min(1, lambda / lambda0)``; ``"const"`` always 1. ``f`` is not 0 for
+  two identical clouds: ``E(P, P) = 2 Cov(P)`` (eq. (3) with ``m_p = m_q``), so
+  ``lambda_max`` is twice the cloud's largest variance; ``f`` is small when both clouds
+  are tight and agree (lambda << lambda0) and tends to 1 as they spread or disagree.
 """
 
 from __future__ import annotations

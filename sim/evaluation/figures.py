@@ -21,7 +21,8 @@ import numpy as np  # noqa: E402
 from sim.evaluation.report import FILTER_NAMES, _order  # noqa: E402
 from sim.evaluation.results import Series  # noqa: E402
 
-COLORS = {"bayes": "tab:blue", "pf": "tab:orange", "pf-spread": "tab:green"}
+COLORS = {"bayes": "tab:blue", "pf": "tab:orange", "pf-spread": "tab:green",
+          "pf-fused": "tab:purple"}
 
 
 def _save(fig, path: Path) -> Path:
@@ -156,7 +157,7 @@ def fig_dropout_stats(doc: dict, path: Path, kind: str = "tiled") -> Path:
             ax.text(0.5, 0.5, "no dropout sweep in this evaluation", ha="center",
                     va="center", transform=ax.transAxes)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"Dropout statistics ({kind} estimate)")
+    fig.suptitle(f"Dropout statistics ({kind} estimate, {doc.get('dropout_scope', 'all runs')})")
     return _save(fig, path)
 
 

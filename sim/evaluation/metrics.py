@@ -8,8 +8,10 @@ covariances ``(N, 2, 2)``) and returns numbers; no I/O, no randomness.
 * Table II: :func:`spearman` (error vs singularity score) and :func:`split_rmse`
   (nominal vs singular RMSE, singular meaning ``s < 0.33``).
 * Figs. 6-7: :func:`dropout_event` -- baseline = mean error over the 5 s before the
-  dropout, peak error during it, recovery time = time from the end of the dropout
-  (when consensus resumes) until the error is back within 1.1x the baseline.
+  dropout, peak error over the dropout and the second after it (the error can jump
+  when consensus resumes), recovery time = time from the end of the dropout (when
+  consensus resumes) until the error is back within 1.1x the baseline *and stays there
+  for 1 s* (a single sample below the line is noise, not a recovery).
 * Not in the paper: :func:`pcrlb_ratio` (RMSE / sqrt(trace(PCRLB))) and :func:`nees`
   with :func:`chi2_bounds` (is a filter overconfident during and after a dropout?).
 """
@@ -28,6 +30,10 @@ SINGULAR_THRESHOLD = 0.33
 BASELINE_WINDOW_S = 5.0
 #: Recovered = error back within this factor of the baseline, per the paper.
 RECOVERY_FACTOR = 1.1
+#: ... and staying there this long (s): the first sample below the line is not enough.
+RECOVERY_HOLD_S = 1.0
+#: The peak is taken over the dropout and this long after it (s).
+PEAK_AFTER_S = 1.0
 
 
 def position_errors(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -144,30 +150,41 @@ def dropout_event(
     horizon: float | None = None,
     baseline_window: float = BASELINE_WINDOW_S,
     factor: float = RECOVERY_FACTOR,
+    hold: float = RECOVERY_HOLD_S,
+    peak_after: float = PEAK_AFTER_S,
 ) -> DropoutMetrics:
     """Baseline, peak, peak-to-base ratio and recovery time of one dropout.
 
     * baseline: mean error over ``[start - baseline_window, start)``;
-    * peak: max error over ``[start, end]``;
-    * recovery time: ``t_r - end`` for the first sample ``t_r >= end`` (and before
-      ``horizon``) with ``err <= factor * baseline``; 0 if the error is already there
-      when consensus resumes. The paper does not say where the clock starts; the end
-      of the dropout is used because that is when recovery can begin.
+    * peak: max error over ``[start, end + peak_after]`` (the dropout and the second
+      after it: the first fused messages can move the estimate further away);
+    * recovery time: ``t_r - end`` for the first sample ``t_r >= end`` from which the
+      error stays ``<= factor * baseline`` for ``hold`` s (every sample in
+      ``[t_r, t_r + hold]``, which must lie before ``horizon`` and within the data);
+      0 if that is so from the moment consensus resumes. The paper does not say where
+      the clock starts; the end of the dropout is used because that is when recovery
+      can begin.
     """
     t, e = np.asarray(t, dtype=float), np.asarray(err, dtype=float)
     base_sel = (t >= event.start - baseline_window) & (t < event.start)
-    during = (t >= event.start) & (t <= event.end)
+    hz = np.inf if horizon is None else horizon
+    during = (t >= event.start) & (t <= event.end + peak_after + 1e-9) & (t < hz)
     nan = float("nan")
     baseline = float(np.mean(e[base_sel])) if base_sel.any() else nan
     peak = float(np.max(e[during])) if during.any() else nan
     ratio = peak / baseline if baseline > 0 else nan
-    hz = np.inf if horizon is None else horizon
     after = np.flatnonzero((t >= event.end) & (t < hz))
     recovery, recovered = nan, False
     if np.isfinite(baseline) and after.size:
-        ok = np.flatnonzero(e[after] <= factor * baseline)
-        if ok.size:
-            recovery, recovered = float(t[after[ok[0]]] - event.end), True
+        ta = t[after]
+        bad = np.flatnonzero(~(e[after] <= factor * baseline))  # NaN counts as bad
+        t_bad_at = np.append(ta[bad], np.inf)  # time of each bad sample, then "never"
+        t_bad = t_bad_at[np.searchsorted(bad, np.arange(ta.size))]  # next bad at or after i
+        eps = 1e-9
+        ok = (t_bad > ta + hold + eps) & (ta + hold <= ta[-1] + eps)
+        hit = np.flatnonzero(ok)
+        if hit.size:
+            recovery, recovered = float(ta[hit[0]] - event.end), True
     return DropoutMetrics(event.start, event.duration, baseline, peak, ratio, recovery, recovered)
 
 

@@ -16,6 +16,7 @@ FILTER_NAMES = {
     "bayes": "Bayes",
     "pf": "Particle (No Spreading)",
     "pf-spread": "Particle (Spreading)",
+    "pf-fused": "Particle (Fused bearings)",
 }
 #: Table I of the paper: RMSE, Std Dev, Max Error (m), tiled estimates, 4 missions
 PAPER_TABLE1 = {
@@ -89,12 +90,16 @@ def table2_md(doc: dict, kind: str, paper: bool = True) -> str:
     return "\n".join(rows)
 
 
-def dropout_md(doc: dict, kind: str) -> str:
-    """Figs. 6-7 as a table: mean peak-to-base ratio / mean recovery time per duration."""
-    filters = _order(list(doc["dropout"].get(kind, {})))
+def dropout_md(doc: dict, kind: str, key: str = "dropout") -> str:
+    """Figs. 6-7 as a table: mean peak-to-base ratio / mean recovery time per duration.
+
+    ``key``: ``"dropout"`` (the paper's runs, ``doc["dropout_scope"]``) or
+    ``"dropout_pooled"`` (every run)."""
+    stats = doc.get(key, {})
+    filters = _order(list(stats.get(kind, {})))
     if not filters:
         return "_no dropout sweep_"
-    durs = sorted({e["duration_s"] for f in filters for e in doc["dropout"][kind][f]})
+    durs = sorted({e["duration_s"] for f in filters for e in stats[kind][f]})
     head = "| filter | " + " | ".join(f"{d:g} s" for d in durs) + " |"
     sep = "|---|" + "---:|" * len(durs)
     out = []
@@ -104,7 +109,7 @@ def dropout_md(doc: dict, kind: str) -> str:
     ):
         out += [f"*{title}*", "", head, sep]
         for f in filters:
-            by = {e["duration_s"]: e for e in doc["dropout"][kind][f]}
+            by = {e["duration_s"]: e for e in stats[kind][f]}
             out.append(
                 f"| {_name(f)} | "
                 + " | ".join(_f(by[d][key], nd) if d in by else "–" for d in durs)
@@ -112,8 +117,8 @@ def dropout_md(doc: dict, kind: str) -> str:
             )
         out.append("")
     ev = [
-        f"{_name(f)}: {sum(e['n_events'] for e in doc['dropout'][kind][f])} events, "
-        f"{sum(e['n_unrecovered'] for e in doc['dropout'][kind][f])} not recovered"
+        f"{_name(f)}: {sum(e['n_events'] for e in stats[kind][f])} events, "
+        f"{sum(e['n_unrecovered'] for e in stats[kind][f])} not recovered"
         for f in filters
     ]
     out.append("Events: " + "; ".join(ev) + ".")
@@ -138,8 +143,10 @@ def nees_md(doc: dict, kind: str) -> str:
         "|---|---|---:|---:|---:|---:|---:|",
     ]
     for f in _order(list(doc["nees"].get(kind, {}))):
-        for w in ("nominal", "during", "after"):
-            r = doc["nees"][kind][f][w]
+        for w in ("nominal", "nominal_geometry", "during", "after"):
+            r = doc["nees"][kind][f].get(w)
+            if r is None:
+                continue
             rows.append(
                 f"| {_name(f)} | {w} | {_f(r['mean'], 2)} | {_f(r['median'], 2)} | "
                 f"{_f(r['frac_above'], 3)} | {_f(r['frac_below'], 3)} | {r['n']} |"
@@ -149,8 +156,9 @@ def nees_md(doc: dict, kind: str) -> str:
 
 def per_run_md(doc: dict, kind: str) -> str:
     rows = [
-        "| run | filter | RMSE | Std | Max | Spearman | Nom. RMSE | Sng. RMSE | singular share |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| run | filter | RMSE | Std | Max | Spearman | Nom. RMSE | Sng. RMSE | singular share "
+        "| RMSE / sqrt(tr PCRLB) | NEES mean |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in doc["per_run"]:
         if r["estimate"] != kind:
@@ -158,7 +166,8 @@ def per_run_md(doc: dict, kind: str) -> str:
         rows.append(
             f"| {r['run']} | `{r['filter']}` | {_f(r['rmse'])} | {_f(r['std'])} | "
             f"{_f(r['max'])} | {_f(r['spearman'])} | {_f(r['nominal_rmse'])} | "
-            f"{_f(r['singular_rmse'])} | {_f(r['singular_fraction'], 2)} |"
+            f"{_f(r['singular_rmse'])} | {_f(r['singular_fraction'], 2)} | "
+            f"{_f(r.get('pcrlb_ratio'), 2)} | {_f(r.get('nees_mean'), 2)} |"
         )
     return "\n".join(rows)
 
@@ -178,8 +187,10 @@ def render(doc: dict, figures: Sequence[str] = ()) -> str:
         f"Runs: {runs}.",
         "",
         f"Singular threshold s < {cfg['singular_threshold']}; dropout baseline = mean error "
-        f"over the {cfg['baseline_window_s']:g} s before a dropout; recovered = error back "
-        f"within {cfg['recovery_factor']:g}x baseline (clock starts when consensus resumes); "
+        f"over the {cfg['baseline_window_s']:g} s before a dropout; peak over the dropout "
+        f"and the {cfg.get('peak_after_s', 0):g} s after it; recovered = error back within "
+        f"{cfg['recovery_factor']:g}x baseline and staying there for "
+        f"{cfg.get('recovery_hold_s', 0):g} s (clock starts when consensus resumes); "
         f"dropouts of {', '.join(f'{d:g}' for d in cfg['dropout_durations_s'])} s every "
         f"{cfg['dropout_every_s']:g} s; seed {cfg['seed']}.",
         "",
@@ -194,8 +205,13 @@ def render(doc: dict, figures: Sequence[str] = ()) -> str:
             "",
             table2_md(doc, kind),
         ]
+    scope = doc.get("dropout_scope", "all runs")
     for kind in doc["estimates"]:
-        parts += ["", f"## Dropout sweep ({kind} estimate)", "", dropout_md(doc, kind)]
+        parts += ["", f"## Dropout sweep ({kind} estimate, {scope}, as the paper)", "",
+                  dropout_md(doc, kind)]
+    if "dropout_pooled" in doc and scope != "all runs":
+        parts += ["", "## Dropout sweep (tiled estimate, all runs pooled; not in the paper)",
+                  "", dropout_md(doc, "tiled", "dropout_pooled")]
     parts += [
         "",
         "## Efficiency: RMSE / sqrt(trace(PCRLB)) (not in the paper)",
@@ -208,8 +224,9 @@ def render(doc: dict, figures: Sequence[str] = ()) -> str:
             f"## Consistency: NEES, 2 dof ({kind} estimate; not in the paper)",
             "",
             f"A consistent filter has mean NEES 2 and 2.5 % of samples above {hi:.2f} "
-            f"(below {lo:.3f}); far above = overconfident. 'after' = the "
-            "10 s after each dropout.",
+            f"(below {lo:.3f}); far above = overconfident. 'nominal' = no dropout, "
+            "'nominal_geometry' = those samples with singularity score >= 0.33, 'after' = "
+            "the 10 s after each dropout.",
             "",
             nees_md(doc, kind),
         ]

@@ -6,7 +6,11 @@ the PCRLB, the injected dropouts). :func:`summarise` pools series like the paper
 ("across all four missions", both agents) per filter and per estimate kind:
 
 * ``table1`` / ``table2`` / ``pcrlb`` from the replays without dropout;
-* ``dropout`` (Figs. 6-7) and the during/after-dropout ``nees`` from the sweep replays.
+* ``dropout`` (Figs. 6-7) and the during/after-dropout ``nees`` from the sweep replays:
+  as the paper did it, on mission 1 only (``dropout_scope``; all runs when none is
+  mission 1), and pooled over every run as an extra (``dropout_pooled``);
+* per run (``per_run``) also the efficiency ratio RMSE / sqrt(trace PCRLB) and the NEES
+  mean, since a pooled ratio hides missions that differ by a factor of 4.
 
 The dict it returns is what ``results.json`` holds (schema
 ``sim/evaluation/results.schema.json``) and what ``report.md`` renders, so the two never
@@ -28,6 +32,8 @@ SCHEMA_ID = "pfleet-results/1"
 ESTIMATES = ("tiled", "continuous")
 #: NEES "after a dropout" window: the first 10 s after consensus resumes
 AFTER_WINDOW_S = 10.0
+#: the paper's dropout experiment: "injected ... multiple times throughout mission 1"
+PAPER_DROPOUT_MISSION = 1
 
 
 @dataclass
@@ -122,6 +128,12 @@ def _per_run(series: Sequence[Series]) -> list[dict]:
                 err = _cat(s.errors(kind) for s in ss)
                 score = _cat(s.score for s in ss)
                 st, sp = m.error_stats(err), m.split_rmse(err, score)
+                pc = [s for s in ss if s.pcrlb is not None]
+                ratio = (m.pcrlb_ratio(_cat(s.errors(kind) for s in pc),
+                                       np.concatenate([s.pcrlb for s in pc]))
+                         if pc else float("nan"))
+                nees = m.nees_summary(_cat(m.nees(s.estimate(kind), s.truth, s.cov)
+                                           for s in ss)).mean
                 rows.append(
                     {
                         "run": run,
@@ -135,6 +147,8 @@ def _per_run(series: Sequence[Series]) -> list[dict]:
                         "nominal_rmse": sp.nominal,
                         "singular_rmse": sp.singular,
                         "singular_fraction": sp.n_singular / max(st.n, 1),
+                        "pcrlb_ratio": ratio,
+                        "nees_mean": nees,
                     }
                 )
     return rows
@@ -149,6 +163,7 @@ def dropout_rows(sweep: Sequence[Series]) -> list[dict]:
                 rows.append(
                     {
                         "run": s.run,
+                        "mission": s.mission,
                         "agent": s.agent,
                         "filter": s.filter,
                         "estimate": kind,
@@ -211,6 +226,7 @@ def _nees(nominal: Sequence[Series], sweep: Sequence[Series], kind: str) -> dict
         nom = [s for s in nominal if s.filter == f]
         swp = [s for s in sweep if s.filter == f]
         vals_nom = _cat(m.nees(s.estimate(kind), s.truth, s.cov) for s in nom)
+        geo_nom = _cat(s.score >= m.SINGULAR_THRESHOLD for s in nom).astype(bool)
         during, after = [], []
         for s in swp:
             v = m.nees(s.estimate(kind), s.truth, s.cov)
@@ -218,6 +234,7 @@ def _nees(nominal: Sequence[Series], sweep: Sequence[Series], kind: str) -> dict
             after.append(v[m.dropout_mask(s.t, s.events, after=AFTER_WINDOW_S)])
         out[f] = {
             "nominal": m.nees_summary(vals_nom).as_dict(),
+            "nominal_geometry": m.nees_summary(vals_nom[geo_nom]).as_dict(),
             "during": m.nees_summary(_cat(during)).as_dict(),
             "after": m.nees_summary(_cat(after)).as_dict(),
         }
@@ -251,7 +268,10 @@ def summarise(
         doc["nees"][kind] = _nees(nominal, sweep, kind)
     doc["per_run"] = _per_run(nominal)
     rows = dropout_rows(sweep)
-    doc["dropout"] = dropout_stats(rows)
+    paper = [r for r in rows if r["mission"] == PAPER_DROPOUT_MISSION]
+    doc["dropout_scope"] = f"mission {PAPER_DROPOUT_MISSION}" if paper else "all runs"
+    doc["dropout"] = dropout_stats(paper or rows)
+    doc["dropout_pooled"] = dropout_stats(rows)
     if include_events:
         doc["dropout_events"] = rows
     doc["timing"] = dict(timing or {})

@@ -55,7 +55,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DATUM = (41.73, -71.32)
 START = {"a1": (-40.0, 0.0), "a2": (40.0, 0.0), "t": (10.0, 60.0)}
 TARGET = np.array(START["t"])
-FILTERS = ("pf-spread", "pf", "bayes")
+FILTERS = ("pf-spread", "pf", "bayes", "pf-fused")
 #: Hostile payloads sent in the memory test (the issue's figure of 100 is measured by
 #: ``python -m sim.bench_hostile``; 20 keep this test within its time budget).
 N_HOSTILE = 20
@@ -111,6 +111,8 @@ num_particles = 600
 [filters.bayes]
 gossip_rate_hz = 1.0
 tile_side = 1.5
+[filters.pf-fused]
+num_particles = 600
 """
     return text
 

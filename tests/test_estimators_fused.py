@@ -92,6 +92,20 @@ def test_bayes_product_gains_certainty_from_nothing():
     assert all(_trace(f) - b < 0.5 * 100 * DIFFUSION for f, b in zip(fs, before, strict=True))
 
 
+def test_chernoff_grid_does_not_gain_certainty_from_nothing():
+    """The grid's ``fusion = "chernoff"`` (geometric mean, w = 1/2) passes the same test:
+    with sensors off the exchanged distributions are (nearly) the same, so their
+    geometric mean is too and only the diffusion acts (same bound as above)."""
+    rng = np.random.default_rng(1)
+    area = Area(0.0, 20.0, 50.0, 70.0)
+    fs = [make_estimator("bayes", {"sigma_deg": 1.5, "fusion": "chernoff"}, area,
+                         np.random.default_rng(i)) for i in range(2)]
+    _run(fs, 30, _static, rng)
+    before = [_trace(f) for f in fs]
+    _run(fs, 100, _static, rng, sensors=False, start=30)
+    assert all(_trace(f) - b > 0.5 * 100 * DIFFUSION for f, b in zip(fs, before, strict=True))
+
+
 def test_a_duplicate_batch_changes_nothing():
     rng = np.random.default_rng(2)
     a, b = _pair(2)

@@ -162,7 +162,7 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
     assert len(pids) == 7 and all(_gone(pid) for pid in pids.values()), pids
     s = json.loads((run / "summary.json").read_text())
     assert s["outcome"] == "done" and s["crashed"] == []
-    assert len(s["rows"]) == 6
+    assert len(s["rows"]) == 8  # 2 agents x 4 filters (pf, pf-spread, bayes, pf-fused)
     assert "RMSE m" in p.stdout and "a2     pf-spread" in p.stdout
     assert f"figure: {run / 'run.png'}" in p.stdout  # the run's picture (run_figure)
     assert (run / "run.png").read_bytes()[:4] == b"\x89PNG"

@@ -12,10 +12,14 @@
 * Consensus: the sender's tile probabilities, sparsified (see :meth:`consensus_payload`);
   the receiver multiplies and normalises (``fusion="product"``, the paper's rule), or
   divides out the information it already shares with that sender
-  (``fusion="channel"``, the channel filter of Grime & Durrant-Whyte 1994). The
-  messages of a step are fused in one sparse product over the listed tiles, own grid
-  times their geometric mean (:meth:`apply_consensus_batch`, docs/performance.md); the
-  channel filter is dense and applies messages one by one.
+  (``fusion="channel"``, the channel filter of Grime & Durrant-Whyte 1994), or takes
+  the normalised geometric mean ``p_i^(1/2) m_j^(1/2)`` (``fusion="chernoff"``,
+  Chernoff fusion / covariance intersection with w = 1/2: consistent whatever the
+  unknown common information, see docs/estimators.md "Why the channel filter cannot
+  be exact here"). The messages of a step are fused in one sparse product over the
+  listed tiles, own grid times their geometric mean (:meth:`apply_consensus_batch`,
+  docs/performance.md); the channel and Chernoff rules are dense and apply messages
+  one by one.
 * Underflow guards: every probability is floored at ``floor`` (1e-300) after each
   update, products are formed in the log domain and normalised by their maximum, so an
   all-zero product cannot occur; a measurement whose linear product underflows is
@@ -35,7 +39,7 @@ from .likelihood import bearing_log_likelihood, normalise_log_weights
 from .motion import step_variance
 from .pf import bearing_input, check_sender
 
-FUSIONS = ("product", "channel")
+FUSIONS = ("product", "channel", "chernoff")
 #: largest diffusion coefficient per explicit substep (stability needs <= 1/6)
 MAX_SUBSTEP = 0.125
 
@@ -173,7 +177,7 @@ class HexBayesFilter:
         return idx, probs
 
     def apply_consensus(self, sender: str, payload) -> None:
-        """Fuse a neighbour's tile message: product (default) or channel filter."""
+        """Fuse a neighbour's tile message: product (default), channel filter or Chernoff."""
         if self.fusion == "product":
             err = self.apply_consensus_batch([(sender, payload)])[0]
             if err is not None:
@@ -186,10 +190,13 @@ class HexBayesFilter:
         mr, cr = self._moments(m.ravel())
         lam = lambda_max(dispersion_from_moments(mo, co, mr, cr))
         logp = np.log(own) + np.log(m.ravel())
-        common = self._channels.get(sender, self._last_sent)
-        if common is not None:
-            logp -= np.log(np.maximum(common.ravel(), self.floor))
-        self._channels[sender] = m.copy()
+        if self.fusion == "channel":
+            common = self._channels.get(sender, self._last_sent)
+            if common is not None:
+                logp -= np.log(np.maximum(common.ravel(), self.floor))
+            self._channels[sender] = m.copy()
+        elif self.fusion == "chernoff":  # p_i^w m_j^(1-w), w = 1/2: never double counts
+            logp *= 0.5
         self._set_from_log(logp)
         self._lambda_max = lam
 

@@ -35,6 +35,8 @@ most ``bearings_per_msg`` own bearings: first those not sent before (newest firs
 then older ones of the last ``history_s`` seconds in a cycle from newest to oldest, so
 a receiver that lost messages gets every bearing of the window again within
 ``history / (bearings_per_msg - new per message)`` messages, without acknowledgements.
+Leaving dropout mode restarts the cycle at the newest bearing, so the first messages
+after a dropout carry the most recent history.
 Each bearing costs 24 bytes on the wire (protocol/README.md); the default 30 keeps
 the message under ``pf``'s ParticleSubset of 100 particles.
 
@@ -260,6 +262,13 @@ class FusedParticleFilter:
             self._replay_from(k0)
 
     def set_dropout(self, active: bool) -> None:
+        """Dropout mode (the core: commanded, or no consensus for ``starved_after_s``).
+
+        Leaving it restarts the resend cycle at the newest bearing: the neighbours most
+        likely missed our messages too, and the most recent bearings matter most to them.
+        """
+        if self._dropout and not active:
+            self._cursor = None
         self._dropout = bool(active)
 
     def estimate(self) -> Estimate:

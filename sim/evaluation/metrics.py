@@ -138,6 +138,8 @@ class DropoutMetrics:
     ratio: float
     recovery_time: float
     recovered: bool
+    #: the old reading: time to the first single sample within ``factor x baseline``
+    first_below: float = float("nan")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -185,7 +187,12 @@ def dropout_event(
         hit = np.flatnonzero(ok)
         if hit.size:
             recovery, recovered = float(ta[hit[0]] - event.end), True
-    return DropoutMetrics(event.start, event.duration, baseline, peak, ratio, recovery, recovered)
+        below = np.flatnonzero(e[after] <= factor * baseline)
+        first = float(ta[below[0]] - event.end) if below.size else nan
+    else:
+        first = nan
+    return DropoutMetrics(event.start, event.duration, baseline, peak, ratio, recovery,
+                          recovered, first)
 
 
 def dropout_events(

@@ -106,7 +106,13 @@ def dropout_md(doc: dict, kind: str, key: str = "dropout") -> str:
     for title, key, nd in (
         ("mean peak-to-base ratio", "mean_ratio", 2),
         ("mean recovery time (s, recovered events)", "mean_recovery_s", 1),
+        ("mean recovery time measured the same way on the replay without dropout "
+         "(s; the floor the error's own fluctuation sets)", "mean_recovery_control_s", 1),
+        ("mean time to the first sample within 1.1x baseline (s; the old reading)",
+         "mean_recovery_first_s", 1),
     ):
+        if not any(key in e for f in filters for e in stats[kind][f]):
+            continue
         out += [f"*{title}*", "", head, sep]
         for f in filters:
             by = {e["duration_s"]: e for e in stats[kind][f]}

@@ -154,12 +154,28 @@ def _per_run(series: Sequence[Series]) -> list[dict]:
     return rows
 
 
-def dropout_rows(sweep: Sequence[Series]) -> list[dict]:
-    """Per-event dropout metrics of every sweep series, both estimates."""
+def _control(nominal: Series | None, s: Series, kind: str) -> list[float]:
+    """Recovery time of each of ``s``'s events measured on the replay *without* dropout
+    (same run, agent, filter, baseline and horizon): how long the undisturbed error takes
+    to stay within the recovery band for the hold time. A dropout recovery time close
+    to it means the filter was back at once; the rest is the error's own fluctuation."""
+    if nominal is None or not s.t.size:
+        return [float("nan")] * len(s.events)
+    hz = float(s.t[-1]) + 1e-9
+    return [m.dropout_event(nominal.t, nominal.errors(kind), ev, horizon=hz).recovery_time
+            for ev in sorted(s.events, key=lambda ev: ev.start)]
+
+
+def dropout_rows(sweep: Sequence[Series], nominal: Sequence[Series] = ()) -> list[dict]:
+    """Per-event dropout metrics of every sweep series, both estimates (with the
+    no-dropout control of :func:`_control` when the ``nominal`` series are given)."""
     rows = []
+    base = {(n.run, n.agent, n.filter): n for n in nominal}
     for s in sweep:
         for kind in ESTIMATES:
-            for d in m.dropout_events(s.t, s.errors(kind), s.events):
+            ctl = _control(base.get((s.run, s.agent, s.filter)), s, kind)
+            evs = sorted(s.events, key=lambda ev: ev.start)
+            for d, c in zip(m.dropout_events(s.t, s.errors(kind), evs), ctl, strict=True):
                 rows.append(
                     {
                         "run": s.run,
@@ -174,6 +190,8 @@ def dropout_rows(sweep: Sequence[Series]) -> list[dict]:
                         "ratio": d.ratio,
                         "recovery_s": d.recovery_time,
                         "recovered": d.recovered,
+                        "recovery_first_s": d.first_below,
+                        "recovery_control_s": c,
                     }
                 )
     return rows
@@ -212,6 +230,10 @@ def dropout_stats(rows: Sequence[dict]) -> dict:
                         "mean_peak": _nanmean([r["peak"] for r in rr]),
                         "mean_baseline": _nanmean([r["baseline"] for r in rr]),
                         "mean_recovery_s": _nanmean([r["recovery_s"] for r in rr]),
+                        "mean_recovery_first_s": _nanmean([r.get("recovery_first_s")
+                                                           for r in rr]),
+                        "mean_recovery_control_s": _nanmean([r.get("recovery_control_s")
+                                                             for r in rr]),
                         "n_events": len(rr),
                         "n_unrecovered": sum(not r["recovered"] for r in rr),
                     }
@@ -267,7 +289,7 @@ def summarise(
         doc["table1"][kind], doc["table2"][kind], doc["pcrlb"][kind] = t1, t2, pc
         doc["nees"][kind] = _nees(nominal, sweep, kind)
     doc["per_run"] = _per_run(nominal)
-    rows = dropout_rows(sweep)
+    rows = dropout_rows(sweep, nominal)
     paper = [r for r in rows if r["mission"] == PAPER_DROPOUT_MISSION]
     doc["dropout_scope"] = f"mission {PAPER_DROPOUT_MISSION}" if paper else "all runs"
     doc["dropout"] = dropout_stats(paper or rows)

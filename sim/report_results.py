@@ -30,19 +30,23 @@ RECIPE = (
 )
 
 
-def _per_mission(doc: dict) -> str:
-    rows = ["| mission | filter | RMSE | Spearman | Nom. RMSE | Sng. RMSE | singular share |",
-            "|---|---|---:|---:|---:|---:|---:|"]
+#: per-mission tables: (header, per_run key, decimals)
+ACCURACY_COLUMNS = (("RMSE", "rmse", 3), ("Spearman", "spearman", 3),
+                    ("Nom. RMSE", "nominal_rmse", 3), ("Sng. RMSE", "singular_rmse", 3),
+                    ("singular share", "singular_fraction", 2))
+EFFICIENCY_COLUMNS = (("RMSE", "rmse", 3), ("RMSE / sqrt(tr PCRLB)", "pcrlb_ratio", 2),
+                      ("NEES mean", "nees_mean", 2))
+
+
+def _per_mission(doc: dict, columns=ACCURACY_COLUMNS) -> str:
+    """One row per mission and filter (tiled estimate) with ``columns`` of ``per_run``."""
+    rows = ["| mission | filter | " + " | ".join(h for h, _, _ in columns) + " |",
+            "|---|---|" + "---:|" * len(columns)]
     for r in doc["per_run"]:
         if r["estimate"] != "tiled":
             continue
-
-        def f(x, nd=3):
-            return "–" if x is None else f"{x:.{nd}f}"
-
-        rows.append(f"| {r['mission']} | `{r['filter']}` | {f(r['rmse'])} | {f(r['spearman'])} | "
-                    f"{f(r['nominal_rmse'])} | {f(r['singular_rmse'])} | "
-                    f"{f(r['singular_fraction'], 2)} |")
+        cells = ["–" if r.get(k) is None else f"{r[k]:.{nd}f}" for _, k, nd in columns]
+        rows.append(f"| {r['mission']} | `{r['filter']}` | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
@@ -169,16 +173,23 @@ def _fused_sentence(doc: dict) -> str:
         f"a pooled RMSE of {fu['rmse']:.2f} m against {pf['rmse']:.2f} m for `pf`, nominal "
         f"{t2['pf-fused']['nominal_rmse']:.2f} m against {t2['pf']['nominal_rmse']:.2f} m"
     ]
-    a, b = _longest(doc, "pf-fused"), _longest(doc, "bayes")
-    if a and b and a["mean_recovery_s"] is not None and b["mean_recovery_s"] is not None:
+    a, b, c = _longest(doc, "pf-fused"), _longest(doc, "bayes"), _longest(doc, "pf")
+    if a and b and c and None not in (a["mean_recovery_s"], b["mean_recovery_s"],
+                                      c["mean_recovery_s"]):
+        def ctl(r: dict) -> str:
+            v = r.get("mean_recovery_control_s")
+            return "" if v is None else f" (without dropout {v:.2f} s)"
+
         parts.append(
             f"after {a['duration_s']:g} s dropouts ({doc.get('dropout_scope')}) it recovers "
-            f"in {a['mean_recovery_s']:.2f} s on average against {b['mean_recovery_s']:.2f} s "
-            f"for the grid and {_longest(doc, 'pf')['mean_recovery_s']:.2f} s for `pf`, "
-            f"with a peak-to-base ratio of {a['mean_ratio']:.2f} (grid {b['mean_ratio']:.2f}, "
-            f"`pf` {_longest(doc, 'pf')['mean_ratio']:.2f}: during a dropout it is a "
-            "one-agent filter whose baseline is lower, and it keeps no memory of the other "
-            "agent's old particles)")
+            f"in {a['mean_recovery_s']:.2f} s on average{ctl(a)} against "
+            f"{b['mean_recovery_s']:.2f} s{ctl(b)} for the grid and "
+            f"{c['mean_recovery_s']:.2f} s{ctl(c)} for `pf` (\"without dropout\": the same "
+            "measure on the undisturbed replay, the time the error's own fluctuation "
+            "takes to stay in the band for 1 s), with a peak-to-base ratio of "
+            f"{a['mean_ratio']:.2f} (grid {b['mean_ratio']:.2f}, `pf` {c['mean_ratio']:.2f}:"
+            " during a dropout it is a one-agent filter whose baseline is lower, and it "
+            "keeps no memory of the other agent's old particles)")
     n = doc["nees"]["tiled"].get("pf-fused", {})
     geo, after = n.get("nominal_geometry", {}), n.get("after", {})
     if geo.get("mean") is not None and after.get("mean") is not None:
@@ -206,21 +217,6 @@ EVALUATION_CHANGES = (
     "bound is not strictly a lower bound for the filters' model (a ratio a little below 1 "
     "is possible) and is read as a reference scale."
 )
-
-
-def _per_mission_efficiency(doc: dict) -> str:
-    rows = ["| mission | filter | RMSE | RMSE / sqrt(tr PCRLB) | NEES mean |",
-            "|---|---|---:|---:|---:|"]
-    for r in doc["per_run"]:
-        if r["estimate"] != "tiled":
-            continue
-
-        def f(x, nd=2):
-            return "–" if x is None else f"{x:.{nd}f}"
-
-        rows.append(f"| {r['mission']} | `{r['filter']}` | {f(r['rmse'], 3)} | "
-                    f"{f(r.get('pcrlb_ratio'))} | {f(r.get('nees_mean'))} |")
-    return "\n".join(rows)
 
 
 def render(doc: dict) -> str:
@@ -275,7 +271,7 @@ def render(doc: dict) -> str:
         "",
         "Per mission (tiled estimate, no dropout):",
         "",
-        _per_mission_efficiency(doc),
+        _per_mission(doc, EFFICIENCY_COLUMNS),
         "",
         "NEES (2 dof) of the tiled estimate against the filter's own covariance; a "
         "consistent filter has mean 2 and 2.5 % of samples above 7.38:",
@@ -303,6 +299,12 @@ def readme_block(doc: dict) -> str:
         table2_md(doc, "tiled"),
         "",
         _differences(doc),
+        "",
+        "What the evaluation now does as the paper did: the dropout experiment on mission 1 "
+        "(the pooled sweep is an extra), the peak over the dropout and the second after "
+        "it, recovery = the first time the error stays within 1.1x the baseline for 1 s; "
+        "efficiency ratios per mission; the PCRLB's Gaussian stand-in makes it a reference "
+        "scale rather than a strict lower bound.",
         "",
         "The dropout sweep (mission 1, as in the paper, and all missions pooled), how the "
         "metrics follow the paper, PCRLB efficiency per mission and NEES consistency: "

@@ -202,6 +202,7 @@ def test_gossip_carries_the_newest_bearings_first_and_at_most_the_budget():
     BearingBatch(np.array([0]), np.zeros(1), np.array([[1e6, 0.0, 1.0, 0.02]])),
     BearingBatch(np.array([0.5]), np.zeros(1), np.array([[0.0, 0.0, 1.0, 0.02]])),
     BearingBatch(np.array([0]), np.zeros(2), np.array([[0.0, 0.0, 1.0, 0.02]])),
+    BearingBatch(np.arange(9), np.zeros(9), np.tile([0.0, 0.0, 1.0, 0.02], (9, 1))),
 ])
 def test_malformed_payloads_are_refused_untouched(payload):
     (f,) = _pair(6)[:1]

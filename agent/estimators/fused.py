@@ -59,12 +59,17 @@ from .tiled import tiled_mean
 
 #: most bearings accepted in one received batch (a sanity bound against a faulty sender)
 MAX_BATCH = 10_000
+#: most bearings of one sender in one step (a DoA sensor gives ~1 per 10 Hz step; this
+#: bounds what one batch can cost in reprocessing: <= 8 x history bearings)
+MAX_PER_STEP = 8
 
 
-def as_bearing_batch(payload, plausible: tuple[np.ndarray, np.ndarray]) -> BearingBatch:
+def as_bearing_batch(payload, plausible: tuple[np.ndarray, np.ndarray],
+                     dt: float = 0.1) -> BearingBatch:
     """Validate a received batch: (N,) sequence numbers (unique, >= 0), (N,) ages >= 0,
-    (N, 4) finite ``east, north, bearing, sigma`` with ``sigma > 0`` and the position
-    inside ``plausible`` (lo, hi). N = 0 is a valid (empty) batch."""
+    at most ``MAX_PER_STEP`` of them in one step of ``dt``, (N, 4) finite ``east, north,
+    bearing, sigma`` with ``sigma > 0`` and the position inside ``plausible`` (lo, hi).
+    N = 0 is a valid (empty) batch."""
     if not isinstance(payload, BearingBatch):
         raise EstimatorInputError(
             f"pf-fused payload: expected a BearingBatch, got {type(payload).__name__}")
@@ -88,6 +93,8 @@ def as_bearing_batch(payload, plausible: tuple[np.ndarray, np.ndarray]) -> Beari
         raise EstimatorInputError("bearing batch: NaN/inf")
     if n and (age.min() < 0 or obs[:, 3].min() <= 0):
         raise EstimatorInputError("bearing batch: ages must be >= 0 and sigmas > 0")
+    if n and np.unique(np.rint(age / dt), return_counts=True)[1].max() > MAX_PER_STEP:
+        raise EstimatorInputError(f"bearing batch: more than {MAX_PER_STEP} bearings in a step")
     lo, hi = plausible
     if n and not (np.all(obs[:, :2] >= lo) and np.all(obs[:, :2] <= hi)):
         raise EstimatorInputError("bearing batch: an agent position outside the plausible "
@@ -234,7 +241,7 @@ class FusedParticleFilter:
         :class:`EstimatorInputError`, state untouched, if malformed).
         """
         check_sender(sender)
-        b = as_bearing_batch(payload, self._plausible)
+        b = as_bearing_batch(payload, self._plausible, self.dt)
         seen = self._seen.setdefault(sender, {})
         if b.seq.size == 0:
             return

@@ -190,6 +190,18 @@ def _fused_sentence(doc: dict) -> str:
             f"{a['mean_ratio']:.2f} (grid {b['mean_ratio']:.2f}, `pf` {c['mean_ratio']:.2f}:"
             " during a dropout it is a one-agent filter whose baseline is lower, and it "
             "keeps no memory of the other agent's old particles)")
+        ca, cb = a.get("mean_recovery_control_s"), b.get("mean_recovery_control_s")
+        fa, fb = a.get("mean_recovery_first_s"), b.get("mean_recovery_first_s")
+        if None not in (ca, cb, fa, fb):
+            verb = "meets" if a["mean_recovery_s"] <= b["mean_recovery_s"] else "misses"
+            parts.append(
+                f"so by the paper's definition it {verb} the goal of recovering as fast as "
+                "the grid; above its own no-dropout figure it needs "
+                f"{a['mean_recovery_s'] - ca:+.2f} s against {b['mean_recovery_s'] - cb:+.2f} s"
+                f" for the grid, and its first sample back within 1.1x baseline comes after "
+                f"{fa:.2f} s against {fb:.2f} s: it is back at once, but its undisturbed "
+                f"error already takes {ca:.2f} s (grid {cb:.2f} s) to stay in the band for "
+                "1 s, and the definition charges each filter that time")
     n = doc["nees"]["tiled"].get("pf-fused", {})
     geo, after = n.get("nominal_geometry", {}), n.get("after", {})
     if geo.get("mean") is not None and after.get("mean") is not None:

@@ -137,8 +137,10 @@ def _differences(doc: dict) -> str:
                      "overconfident, as expected when tile probabilities are multiplied at "
                      "every consensus so the same information is counted again and again "
                      "(the estimators' `fusion = \"channel\"` option divides the common part "
-                     "out: `pfleet evaluate RUNS --filters bayes --param fusion=channel`, "
-                     "measured in docs/estimators.md); the paper's Table I has Bayes only "
+                     "out: `pfleet evaluate RUNS --filters bayes --param fusion=channel`; "
+                     "it cannot be exact while the grid diffuses, and `fusion = \"chernoff\"`,"
+                     " a geometric mean, is consistent by construction; both measured in "
+                     "docs/estimators.md); the paper's Table I has Bayes only "
                      "0.12 m behind")
     parts.append(text + ".")
     parts.append(

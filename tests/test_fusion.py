@@ -286,6 +286,6 @@ def test_sixteen_agents_track_with_pure_cores():
                         if j != i:
                             c.on_consensus(t + 0.05, ids[i], f.key, f.gossip)
     rmse = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in err.items()}
-    assert len(rmse) == 48
+    assert len(rmse) == 16 * len(m.agent.filters)  # every agent, every mission filter
     worst = max(rmse, key=rmse.get)
     assert rmse[worst] < 6.0, (worst, rmse[worst])

@@ -77,7 +77,7 @@ def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
         assert not cfg.zenoh.multicast_scouting and len(cfg.zenoh.connect) == 5
         assert cfg.security.keys_dir == tmp_path / "keys" and not cfg.security.insecure
         if v.role == "agent":
-            assert [f.name for f in cfg.filters] == ["pf", "pf-spread", "bayes"]
+            assert [f.name for f in cfg.filters] == ["pf", "pf-spread", "bayes", "pf-fused"]
             assert cfg.filter("pf").params["M"] == 700
             assert cfg.sensor.sigma_deg == m.agent.sigma_deg
     # the mission copy is the fleet actually run (K = 4, default layout included)
@@ -162,7 +162,7 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
     assert len(pids) == 7 and all(_gone(pid) for pid in pids.values()), pids
     s = json.loads((run / "summary.json").read_text())
     assert s["outcome"] == "done" and s["crashed"] == []
-    assert len(s["rows"]) == 6
+    assert len(s["rows"]) == 8  # 2 agents x 4 filters (pf, pf-spread, bayes, pf-fused)
     assert "RMSE m" in p.stdout and "a2     pf-spread" in p.stdout
     assert f"figure: {run / 'run.png'}" in p.stdout  # the run's picture (run_figure)
     assert (run / "run.png").read_bytes()[:4] == b"\x89PNG"

@@ -6,7 +6,11 @@ the PCRLB, the injected dropouts). :func:`summarise` pools series like the paper
 ("across all four missions", both agents) per filter and per estimate kind:
 
 * ``table1`` / ``table2`` / ``pcrlb`` from the replays without dropout;
-* ``dropout`` (Figs. 6-7) and the during/after-dropout ``nees`` from the sweep replays.
+* ``dropout`` (Figs. 6-7) and the during/after-dropout ``nees`` from the sweep replays:
+  as the paper did it, on mission 1 only (``dropout_scope``; all runs when none is
+  mission 1), and pooled over every run as an extra (``dropout_pooled``);
+* per run (``per_run``) also the efficiency ratio RMSE / sqrt(trace PCRLB) and the NEES
+  mean, since a pooled ratio hides missions that differ by a factor of 4.
 
 The dict it returns is what ``results.json`` holds (schema
 ``sim/evaluation/results.schema.json``) and what ``report.md`` renders, so the two never
@@ -28,6 +32,8 @@ SCHEMA_ID = "pfleet-results/1"
 ESTIMATES = ("tiled", "continuous")
 #: NEES "after a dropout" window: the first 10 s after consensus resumes
 AFTER_WINDOW_S = 10.0
+#: the paper's dropout experiment: "injected ... multiple times throughout mission 1"
+PAPER_DROPOUT_MISSION = 1
 
 
 @dataclass
@@ -122,6 +128,12 @@ def _per_run(series: Sequence[Series]) -> list[dict]:
                 err = _cat(s.errors(kind) for s in ss)
                 score = _cat(s.score for s in ss)
                 st, sp = m.error_stats(err), m.split_rmse(err, score)
+                pc = [s for s in ss if s.pcrlb is not None]
+                ratio = (m.pcrlb_ratio(_cat(s.errors(kind) for s in pc),
+                                       np.concatenate([s.pcrlb for s in pc]))
+                         if pc else float("nan"))
+                nees = m.nees_summary(_cat(m.nees(s.estimate(kind), s.truth, s.cov)
+                                           for s in ss)).mean
                 rows.append(
                     {
                         "run": run,
@@ -135,20 +147,39 @@ def _per_run(series: Sequence[Series]) -> list[dict]:
                         "nominal_rmse": sp.nominal,
                         "singular_rmse": sp.singular,
                         "singular_fraction": sp.n_singular / max(st.n, 1),
+                        "pcrlb_ratio": ratio,
+                        "nees_mean": nees,
                     }
                 )
     return rows
 
 
-def dropout_rows(sweep: Sequence[Series]) -> list[dict]:
-    """Per-event dropout metrics of every sweep series, both estimates."""
+def _control(nominal: Series | None, s: Series, kind: str) -> list[float]:
+    """Recovery time of each of ``s``'s events measured on the replay *without* dropout
+    (same run, agent, filter, baseline and horizon): how long the undisturbed error takes
+    to stay within the recovery band for the hold time. A dropout recovery time close
+    to it means the filter was back at once; the rest is the error's own fluctuation."""
+    if nominal is None or not s.t.size:
+        return [float("nan")] * len(s.events)
+    hz = float(s.t[-1]) + 1e-9
+    return [m.dropout_event(nominal.t, nominal.errors(kind), ev, horizon=hz).recovery_time
+            for ev in sorted(s.events, key=lambda ev: ev.start)]
+
+
+def dropout_rows(sweep: Sequence[Series], nominal: Sequence[Series] = ()) -> list[dict]:
+    """Per-event dropout metrics of every sweep series, both estimates (with the
+    no-dropout control of :func:`_control` when the ``nominal`` series are given)."""
     rows = []
+    base = {(n.run, n.agent, n.filter): n for n in nominal}
     for s in sweep:
         for kind in ESTIMATES:
-            for d in m.dropout_events(s.t, s.errors(kind), s.events):
+            ctl = _control(base.get((s.run, s.agent, s.filter)), s, kind)
+            evs = sorted(s.events, key=lambda ev: ev.start)
+            for d, c in zip(m.dropout_events(s.t, s.errors(kind), evs), ctl, strict=True):
                 rows.append(
                     {
                         "run": s.run,
+                        "mission": s.mission,
                         "agent": s.agent,
                         "filter": s.filter,
                         "estimate": kind,
@@ -159,6 +190,8 @@ def dropout_rows(sweep: Sequence[Series]) -> list[dict]:
                         "ratio": d.ratio,
                         "recovery_s": d.recovery_time,
                         "recovered": d.recovered,
+                        "recovery_first_s": d.first_below,
+                        "recovery_control_s": c,
                     }
                 )
     return rows
@@ -197,6 +230,10 @@ def dropout_stats(rows: Sequence[dict]) -> dict:
                         "mean_peak": _nanmean([r["peak"] for r in rr]),
                         "mean_baseline": _nanmean([r["baseline"] for r in rr]),
                         "mean_recovery_s": _nanmean([r["recovery_s"] for r in rr]),
+                        "mean_recovery_first_s": _nanmean([r.get("recovery_first_s")
+                                                           for r in rr]),
+                        "mean_recovery_control_s": _nanmean([r.get("recovery_control_s")
+                                                             for r in rr]),
                         "n_events": len(rr),
                         "n_unrecovered": sum(not r["recovered"] for r in rr),
                     }
@@ -211,6 +248,7 @@ def _nees(nominal: Sequence[Series], sweep: Sequence[Series], kind: str) -> dict
         nom = [s for s in nominal if s.filter == f]
         swp = [s for s in sweep if s.filter == f]
         vals_nom = _cat(m.nees(s.estimate(kind), s.truth, s.cov) for s in nom)
+        geo_nom = _cat(s.score >= m.SINGULAR_THRESHOLD for s in nom).astype(bool)
         during, after = [], []
         for s in swp:
             v = m.nees(s.estimate(kind), s.truth, s.cov)
@@ -218,6 +256,7 @@ def _nees(nominal: Sequence[Series], sweep: Sequence[Series], kind: str) -> dict
             after.append(v[m.dropout_mask(s.t, s.events, after=AFTER_WINDOW_S)])
         out[f] = {
             "nominal": m.nees_summary(vals_nom).as_dict(),
+            "nominal_geometry": m.nees_summary(vals_nom[geo_nom]).as_dict(),
             "during": m.nees_summary(_cat(during)).as_dict(),
             "after": m.nees_summary(_cat(after)).as_dict(),
         }
@@ -250,8 +289,11 @@ def summarise(
         doc["table1"][kind], doc["table2"][kind], doc["pcrlb"][kind] = t1, t2, pc
         doc["nees"][kind] = _nees(nominal, sweep, kind)
     doc["per_run"] = _per_run(nominal)
-    rows = dropout_rows(sweep)
-    doc["dropout"] = dropout_stats(rows)
+    rows = dropout_rows(sweep, nominal)
+    paper = [r for r in rows if r["mission"] == PAPER_DROPOUT_MISSION]
+    doc["dropout_scope"] = f"mission {PAPER_DROPOUT_MISSION}" if paper else "all runs"
+    doc["dropout"] = dropout_stats(paper or rows)
+    doc["dropout_pooled"] = dropout_stats(rows)
     if include_events:
         doc["dropout_events"] = rows
     doc["timing"] = dict(timing or {})

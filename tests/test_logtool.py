@@ -11,6 +11,7 @@ import pytest
 from mcap.reader import make_reader
 
 from basestation import logtool
+from sim import missions
 from sim.generate import main as generate
 
 START = 1_800_000_000.0  # 2027-01-15 08:00 UTC
@@ -89,7 +90,7 @@ def test_export_csv(run, tmp_path):
     with open(tmp_path / "estimates.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == counts["estimates"]
-    assert {r["filter"] for r in rows} == {"pf", "pf-spread", "bayes"}
+    assert {r["filter"] for r in rows} == {f.name for f in missions.load(1).agent.filters}
     assert float(rows[0]["log_time"]) >= START
 
 

@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from agent.mission import MissionError, parse_links
 from basestation.cli_common import add_zenoh_args, zenoh_spec
-from basestation.mission import MissionError, parse_links
 from basestation.tracker import Entry, Outbox, receivers
 from protocol import CommandAck, Keys, LinkCommand, MessageError, validate_link_spec
 
@@ -42,7 +42,7 @@ def _floats(text: str, n_min: int, n_max: int, what: str) -> list[float]:
 
 
 def _links(args: argparse.Namespace) -> tuple[str, ...]:
-    """``--links a1>a2,a2>a1`` validated (basestation.mission.parse_links)."""
+    """``--links a1>a2,a2>a1`` validated (agent.mission.parse_links)."""
     return parse_links([s.strip() for s in args.links.split(",") if s.strip()], None, "--links")
 
 

@@ -28,9 +28,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from agent.layout import with_agents
+from agent.mission import MissionError, load
 from basestation.cli_common import add_zenoh_args, stop_event, zenoh_spec
-from basestation.layout import with_agents
-from basestation.mission import MissionError, load
 from basestation.monitor import Monitor
 from basestation.tracker import CommandTracker
 from basestation.view import ViewInput, render
@@ -65,6 +65,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="stop after S seconds (default: run until Ctrl-C / SIGTERM)")
     p.add_argument("--no-schedule", action="store_true",
                    help="ignore the mission's dropout schedule")
+    p.add_argument("--check", action="store_true",
+                   help="validate the mission (filters through the estimator factory) and "
+                        "exit: 0 valid, 2 invalid (the message names the bad key)")
     add_zenoh_args(p)
     return p.parse_args(argv)
 
@@ -210,6 +213,10 @@ def run(args: argparse.Namespace) -> int:
     except MissionError as e:
         print(f"pfleet base: {e}", file=sys.stderr)
         return 2
+    if args.check:
+        print(f"{args.mission}: ok (mission {mission.name}: {len(mission.agents)} agent(s), "
+              f"filters {', '.join(f.name for f in mission.agent.filters)})")
+        return 0
     if args.no_schedule:
         import dataclasses
 

@@ -1,6 +1,6 @@
 """Plans -> vehicle commands (pure).
 
-A vehicle's plan (:class:`basestation.mission.PlanStep` list) compiles into a short list
+A vehicle's plan (:class:`agent.mission.PlanStep` list) compiles into a short list
 of commands the vehicle process executes through its autopilot:
 
 * :class:`FollowWaypoints`: consecutive movement steps (``goto``, ``waypoints``,
@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from basestation.mission import PlanStep, Point, Vehicle
+from agent.mission import PlanStep, Point, Vehicle
 
 #: radius of the station keep a plan ends with when its last step moves (m)
 FINAL_HOLD_RADIUS = 3.0

@@ -26,8 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from basestation.document import to_document
-from basestation.mission import Mission
+from agent.mission import Mission, to_document
 from basestation.plan import (
     Command,
     FollowWaypoints,

@@ -3,7 +3,7 @@
 A link spec is ``{links, model, params, start, duration}``. It arrives as a
 ``LinkCommand`` on the mesh (:func:`validate_link_spec`), as an agent config's
 ``[[links]]`` table (``agent/config.py``) and as a mission's ``[[dropout]]`` schedule
-entry (``basestation/mission.py``, which adds its own rules on top). All of them go
+entry (``agent/mission.py``, which adds its own rules on top). All of them go
 through :func:`parse_link_spec` into a :class:`LinkSpec`; errors are
 :class:`LinkSpecError` (a :class:`MessageError`) naming the field, e.g.
 ``link.params.p: expected number in [0, 1] (a probability), got 2.0``.

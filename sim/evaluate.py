@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _tasks(runs: list[str], filters: list[str] | None) -> list[tuple[str, str]]:
-    from basestation.mission import load as load_mission_file
+    from agent.mission import load as load_mission_file
     from sim.replay import select_filters
 
     tasks = []

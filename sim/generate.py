@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.mission import Mission, Vehicle
 from agent.sensor import SimulatedDoa
-from basestation.mission import Mission, Vehicle
 from basestation.plan import FollowWaypoints, StationKeep, expected_duration, plan_commands
 from sim.usv import Autopilot, ItemKind, MissionItem, UsvParams
 
@@ -324,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from basestation.mission import load as load_mission_file
+    from agent.mission import load as load_mission_file
     from sim import missions
 
     path = missions.path(args.mission) if args.mission else Path(args.mission_file)

@@ -36,11 +36,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agent.layout import with_agents
+from agent.mission import Mission, MissionError, link_spec, to_document
+from agent.mission import load as load_mission
 from basestation import tomlw
-from basestation.document import to_document
-from basestation.layout import with_agents
-from basestation.mission import Mission, MissionError, link_spec
-from basestation.mission import load as load_mission
 from basestation.summary import summarize, table
 from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor

@@ -42,8 +42,8 @@ import numpy as np
 
 from agent.config import AgentConfig, parse_config
 from agent.core import AgentCore, StepOutput
-from basestation.mission import FilterSpec, Mission
-from basestation.mission import load as load_mission_file
+from agent.mission import FilterSpec, Mission
+from agent.mission import load as load_mission_file
 from sim.missions import agent_config as mission_agent_config
 
 # --------------------------------------------------------------------------- inputs

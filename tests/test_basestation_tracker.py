@@ -5,9 +5,8 @@ from __future__ import annotations
 import pytest
 
 import sim.missions
-from basestation.document import to_document
-from basestation.layout import with_agents
-from basestation.mission import from_dict
+from agent.layout import with_agents
+from agent.mission import from_dict, to_document
 from basestation.tracker import CommandTracker, Outbox, receivers
 from protocol import CommandAck, LinkCommand, VehicleCommand, decode, encode
 from protocol import Mission as MissionMsg

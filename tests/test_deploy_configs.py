@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from agent.config import load_config
-from basestation.mission import load as load_mission
+from agent.mission import load as load_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"

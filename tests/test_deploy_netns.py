@@ -118,7 +118,7 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
     if reason is not None:
         pytest.skip(f"network namespaces unavailable: {reason}")
     from agent.geo import LocalFrame
-    from basestation.mission import parse as parse_mission
+    from agent.mission import parse as parse_mission
 
     mission_text = _mission()
     mission = parse_mission(mission_text)

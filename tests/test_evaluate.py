@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import sim.missions as missions
-from basestation.mission import load as load_mission_file
+from agent.mission import load as load_mission_file
 from sim.evaluate import main
 from sim.evaluation.results import summarise
 from sim.evaluation.schema import validate_results

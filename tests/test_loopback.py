@@ -21,10 +21,10 @@ import pytest
 
 import sim.missions
 from agent.config import parse_config
+from agent.layout import with_agents
+from agent.mission import MissionError
+from agent.mission import load as load_mission
 from basestation import tomlw
-from basestation.layout import with_agents
-from basestation.mission import MissionError
-from basestation.mission import load as load_mission
 from protocol import Estimate, LinkCommand, VehicleState
 from protocol.log import read_log, scan_log
 from sim.loopback import agent_config, parse_schedule, plan

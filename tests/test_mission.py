@@ -1,4 +1,4 @@
-"""Mission file parsing and validation (basestation.mission): pure, no I/O."""
+"""Mission file parsing and validation (agent.mission): pure, no I/O."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from basestation.mission import MissionError, parse
+from agent.mission import MissionError, estimator_params, from_dict, gossip_hz, parse, to_document
 
 BASE = """
 [datum]
@@ -156,6 +156,49 @@ kind = "pf"
     )
 
 
+FILTERS = BASE + """
+[agents]
+subset_size = 50
+[[agents.filters]]
+name = "pf"
+kind = "pf"
+params = { num_particles = 500, r_max = 0.3 }
+[[agents.filters]]
+name = "bayes"
+kind = "bayes"
+gossip_hz = 1.0
+"""
+
+
+def test_filter_params_validated_through_the_estimator_factory() -> None:
+    """An unknown or out-of-range parameter fails at load, naming its key path."""
+    m = parse(FILTERS)
+    pf, bayes = m.agent.filters
+    p = estimator_params(m.agent, pf)
+    assert (p["M"], p["M_j"], p["r_max"], p["sigma_deg"], p["dt"]) == (500, 50, 0.3, 2.0, 0.1)
+    assert gossip_hz(m.agent, bayes) == 1.0 and gossip_hz(m.agent, pf) == 2.0
+    assert "M" not in estimator_params(m.agent, bayes)
+    assert _err(FILTERS.replace("r_max = 0.3", "r_maxx = 0.3")).startswith(
+        "agents.filters[0].params.r_maxx: unknown key (valid: ")
+    assert _err(FILTERS.replace("num_particles = 500", "num_particles = -5")) == (
+        "agents.filters[0].params.num_particles: must be > 0, got -5")
+    assert _err(FILTERS.replace("r_max = 0.3", "r_max = -1.0")) == (
+        "agents.filters[0].params.r_max: must be > 0, got -1.0")
+    assert _err(FILTERS.replace("r_max = 0.3", 'resampling = "best"')).startswith(
+        "agents.filters[0].params.resampling: 'best' not one of")
+    assert _err(FILTERS.replace("r_max = 0.3", "M = 10")).startswith(
+        "agents.filters[0].params.M: unknown key (use num_particles)")
+    assert _err(FILTERS.replace("gossip_hz = 1.0", "params = { num_particles = 9 }")).startswith(
+        "agents.filters[1].params.num_particles: unknown key")
+    assert _err(FILTERS.replace("subset_size = 50", "subset_size = 600")) == (
+        "agents.filters[0].subset_size: expected <= num_particles (500), got 600")
+
+
+def test_document_round_trip_keeps_per_filter_overrides() -> None:
+    m = parse(FILTERS)
+    assert from_dict(to_document(m)) == m
+
+
 def test_nan_and_toml_errors() -> None:
     assert _err(BASE.replace("xmin = -10.0", "xmin = nan")) == "area.xmin: expected number, got nan"
     assert _err("[datum\n").startswith("<mission>: invalid TOML")
@@ -169,3 +212,17 @@ def test_orbit_parses() -> None:
     )
     step = parse(text).target.plan[0]
     assert step.kind == "orbit" and step.clockwise and math.isclose(step.radius, 20.0)
+
+
+def test_base_check_names_the_bad_filter_key(tmp_path, capsys) -> None:
+    """``pfleet base --check``: exit 0 for a valid mission, 2 naming the key path of a bad one."""
+    from basestation.main import main
+
+    good = tmp_path / "good.toml"
+    good.write_text(FILTERS)
+    assert main(["--mission", str(good), "--check"]) == 0
+    assert "ok (mission mission: 2 agent(s), filters pf, bayes)" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text(FILTERS.replace("r_max = 0.3", "r_maxx = 0.3"))
+    assert main(["--mission", str(bad), "--check"]) == 2
+    assert "agents.filters[0].params.r_maxx: unknown key" in capsys.readouterr().err

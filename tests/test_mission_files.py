@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import sim.missions
-from basestation.layout import with_agents
+from agent.layout import with_agents
 from basestation.plan import plan_commands, position_at
 
 

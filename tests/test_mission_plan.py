@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from basestation.layout import with_agents
-from basestation.mission import MissionError, PlanStep, Vehicle, parse, waypoint_count
+from agent.layout import with_agents
+from agent.mission import MissionError, PlanStep, Vehicle, parse, waypoint_count
 from basestation.plan import (
     FollowWaypoints,
     StationKeep,

@@ -10,8 +10,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from basestation.mission import FilterSpec, Mission
-from basestation.mission import load as _load_file
+from agent.mission import FilterSpec, Mission
+from agent.mission import load as _load_file
 
 HERE = Path(__file__).resolve().parent
 NUMBERS = (1, 2, 3, 4)

@@ -73,7 +73,8 @@ class CommandRunner:
     """One worker thread executing vehicle commands in arrival order."""
 
     def __init__(self, link: Any, frame: LocalFrame) -> None:
-        self._link, self._frame = link, frame
+        self._link = link
+        self.frame = frame  # the applied mission's datum (the node sets it on a switch)
         self.results: queue.SimpleQueue[tuple[VehicleCommand, bool, str]] = queue.SimpleQueue()
         self._todo: queue.SimpleQueue[VehicleCommand | None] = queue.SimpleQueue()
         self._running: set[str] = set()
@@ -99,7 +100,7 @@ class CommandRunner:
             if cmd is None:
                 return
             try:
-                ok, detail = execute(self._link, self._frame, cmd)
+                ok, detail = execute(self._link, self.frame, cmd)
             except Exception as e:  # a failing command must not kill the worker
                 ok, detail = False, f"{type(e).__name__}: {e}"[:500]
             with self._lock:

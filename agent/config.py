@@ -1,10 +1,19 @@
-"""The agent's TOML config, validated into frozen dataclasses.
+"""The vehicle config: who this process is and how it reaches its vehicle and the mesh.
+
+It holds only the vehicle: id and role, the autopilot link, the Zenoh identity and
+endpoints, the mesh prefix, the DoA sensor driver, the run directory, the seed and
+where the last accepted mission is cached. Everything a fleet shares (datum, area,
+filters and their parameters, rates, subset size, sigma, link rules) arrives in the
+Mission (:mod:`agent.mission`; applied by :mod:`agent.applied`).
 
 ``load_config(path)`` reads a file with :mod:`tomllib`; ``parse_config(data, base_dir)``
 validates an already-parsed mapping. Every error is a :class:`ConfigError` whose
 message starts with the dotted key at fault, e.g.
-``filters.pf-spread.num_particles: expected int > 0, got -3``. Unknown keys are
-errors too (a typo must not silently become a default). Relative paths are resolved
+``mavlink.stale_after_s: expected number > 0, got -3``. Unknown keys are errors too
+(a typo must not silently become a default). Keys of the old combined form that now
+belong to the mission (``[datum]``, ``[filters.*]``, ``step_rate_hz``, ...) are
+accepted, ignored and listed in :attr:`AgentConfig.deprecations`; so is the old
+``[fleet] prefix`` spelling of ``[mesh] prefix``. Relative paths are resolved
 against ``base_dir`` (the config file's directory). ``docs/agent.md`` lists every
 key with its default; ``agent/examples/`` has complete files.
 """
@@ -19,15 +28,21 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from agent.estimators.api import FILTER_KINDS, Area
-from agent.linkemu import LinkSpec, LinkSpecError, parse_link_spec
-
 ROLES = ("agent", "target")
 ZENOH_MODES = ("peer", "client", "router")
 SENSOR_KINDS = ("simulated", "driver", "krakensdr", "net", "none")
-#: ids, filter names / keys and prefix segments become Zenoh key chunks (protocol/keys.py: <= 64)
+#: ids and prefix segments become Zenoh key chunks (protocol/keys.py: <= 64)
 _NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _MISSING = object()
+#: Keys of the old combined config that the mission sets now (accepted and ignored).
+MOVED_TO_MISSION = {
+    "step_rate_hz": "agents.step_hz", "gossip_rate_hz": "agents.gossip_hz",
+    "subset_size": "agents.subset_size", "state_rate_hz": "agents.state_hz",
+    "health_rate_hz": "agents.health_hz", "starved_after_s": "agents.starved_after_s",
+    "datum": "[datum]", "area": "[area]", "filters": "[[agents.filters]]",
+    "links": "[[dropout]] / pfleet dropout",
+}
+MOVED_SENSOR_KEYS = {"sigma_deg": "agents.sigma_deg", "rate_hz": "agents.bearing_hz"}
 
 
 class ConfigError(ValueError):
@@ -53,14 +68,6 @@ class MavlinkConfig:
 
 
 @dataclass(frozen=True)
-class Datum:
-    """``[datum]``: origin of the local east/north frame."""
-
-    lat: float
-    lon: float
-
-
-@dataclass(frozen=True)
 class ZenohConfig:
     """``[zenoh]``: either the fields, or a Zenoh JSON5 ``config_file`` used as is."""
 
@@ -74,11 +81,15 @@ class ZenohConfig:
 @dataclass(frozen=True)
 class SensorConfig:
     """``[sensor]``: the DoA sensor (simulated from ground truth, a KrakenSDR, a network
-    receiver, a driver class, or none)."""
+    receiver, a driver class, or none).
+
+    The bearing noise and rate of the simulated sensor are the mission's
+    (``agents.sigma_deg``, ``agents.bearing_hz``); what is here is the hardware's
+    (``sigma_deg``: the std of a real receiver's readings that carry none).
+    """
 
     kind: str = "simulated"
-    sigma_deg: float = 5.0
-    rate_hz: float = 10.0
+    sigma_deg: float = 2.0
     bias_deg: float = 0.0
     seed: int | None = None
     relative: bool = False
@@ -88,60 +99,36 @@ class SensorConfig:
     real: Any = None  # agent.doa_config.RealSensorConfig for kind krakensdr / net
 
     @property
-    def sigma(self) -> float:
-        """Bearing noise standard deviation in radians."""
-        return math.radians(self.sigma_deg)
-
-    @property
     def bias(self) -> float:
         """Bearing bias in radians."""
         return math.radians(self.bias_deg)
 
 
 @dataclass(frozen=True)
-class FilterConfig:
-    """``[filters.NAME]``: one named filter; ``params`` is what ``make_estimator`` gets."""
-
-    name: str
-    kind: str
-    key: str
-    subset_size: int
-    gossip_rate_hz: float
-    params: Mapping[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
 class AgentConfig:
-    """A validated agent/target config."""
+    """A validated vehicle config (agent or target)."""
 
     vehicle: VehicleConfig
     mavlink: MavlinkConfig
-    datum: Datum
-    area: Area
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     prefix: str = "pfleet"
     sensor: SensorConfig = field(default_factory=SensorConfig)
-    filters: tuple[FilterConfig, ...] = ()
-    links: tuple[LinkSpec, ...] = ()
-    step_rate_hz: float = 10.0
-    gossip_rate_hz: float = 2.0
-    subset_size: int = 100
-    state_rate_hz: float = 5.0
-    health_rate_hz: float = 1.0
-    starved_after_s: float = 2.0
     run_dir: Path = Path("runs/latest")
+    #: the last accepted mission (wire bytes); None: ``<run_dir>/../<id>.mission``
+    mission_cache: Path | None = None
     seed: int = 0
+    deprecations: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def is_agent(self) -> bool:
         return self.vehicle.role == "agent"
 
-    def filter(self, name: str) -> FilterConfig:
-        """The filter called ``name`` (KeyError if none)."""
-        for f in self.filters:
-            if f.name == name:
-                return f
-        raise KeyError(name)
+    @property
+    def mission_cache_path(self) -> Path:
+        """Where the last accepted mission is kept across restarts."""
+        if self.mission_cache is not None:
+            return self.mission_cache
+        return Path(self.run_dir).parent / f"{self.vehicle.id}.mission"
 
 
 # --------------------------------------------------------------------------- reader
@@ -254,10 +241,6 @@ def _positive(x: float) -> bool:
 
 _POS = {"check": _positive, "what": "number > 0"}
 
-#: Config names of the estimator params the agent sets itself (factory names in brackets).
-_OWN_PARAMS = {"num_particles": "M", "subset_size": "M_j"}
-
-
 # --------------------------------------------------------------------------- sections
 def _vehicle(t: _Table) -> VehicleConfig:
     v = VehicleConfig(t.name("id"), t.str("role", "agent", choices=ROLES))
@@ -273,21 +256,6 @@ def _mavlink(t: _Table, base: Path) -> MavlinkConfig:
     )
     t.done()
     return m
-
-
-def _datum(t: _Table) -> Datum:
-    lat = t.float("lat", check=lambda x: -90 < x < 90, what="latitude in (-90, 90)")
-    lon = t.float("lon", check=lambda x: -180 <= x <= 180, what="longitude in [-180, 180]")
-    t.done()
-    return Datum(lat, lon)
-
-
-def _area(t: _Table) -> Area:
-    xmin, ymin = t.float("xmin"), t.float("ymin")
-    xmax = t.float("xmax", check=lambda x: x > xmin, what=f"number > xmin ({xmin})")
-    ymax = t.float("ymax", check=lambda y: y > ymin, what=f"number > ymin ({ymin})")
-    t.done()
-    return Area(xmin, ymin, xmax, ymax)
 
 
 def _zenoh(t: _Table, base: Path) -> ZenohConfig:
@@ -308,12 +276,15 @@ def _zenoh(t: _Table, base: Path) -> ZenohConfig:
     return z
 
 
-def _sensor(t: _Table, base_rate: float) -> SensorConfig:
+def _sensor(t: _Table, notes: list[str]) -> SensorConfig:
     kind = t.str("kind", "simulated", choices=SENSOR_KINDS)
+    for old, new in MOVED_SENSOR_KEYS.items():
+        if t.has(old) and (old != "sigma_deg" or kind == "simulated"):
+            t.used.add(old)
+            notes.append(f"{t.where(old)}: ignored, the mission sets it ({new})")
     s = SensorConfig(
         kind=kind,
-        sigma_deg=t.float("sigma_deg", 5.0, **_POS),
-        rate_hz=t.float("rate_hz", base_rate, **_POS),
+        sigma_deg=t.float("sigma_deg", 2.0, **_POS),
         bias_deg=t.float("bias_deg", 0.0),
         seed=t.int("seed", None, min=0, what="int >= 0"),
         relative=t.bool("relative", False),
@@ -331,124 +302,49 @@ def _sensor(t: _Table, base_rate: float) -> SensorConfig:
     return s
 
 
-def _filter(
-    name: str, t: _Table, subset_size: int, gossip_rate: float, sigma_deg: float, dt: float
-) -> FilterConfig:
-    """One ``[filters.NAME]`` table; ``params`` become exactly what ``make_estimator`` gets.
-
-    ``num_particles`` and ``subset_size`` map to the factory's ``M`` and ``M_j``;
-    ``sigma_deg`` defaults to the sensor's and ``dt`` to ``1 / step_rate_hz``; every
-    other key is an estimator parameter (``agent/estimators/factory.py``), validated by
-    :func:`agent.estimators.resolve_params`.
-    """
-    from agent.estimators.factory import EstimatorConfigError, defaults, resolve_params
-
-    if not _NAME_RE.match(name):
-        raise ConfigError(f"{t.path}: filter names are 1-64 letters, digits, '_' or '-'")
-    default_kind = name if name in FILTER_KINDS else _MISSING
-    kind = t.str("kind", default_kind, choices=FILTER_KINDS)
-    key = t.name("key", name)
-    rate = t.float("gossip_rate_hz", gossip_rate, **_POS)
-    for factory_name in ("M", "M_j"):
-        if t.has(factory_name):
-            own = next(k for k, v in _OWN_PARAMS.items() if v == factory_name)
-            raise ConfigError(f"{t.where(factory_name)}: unknown key (use {own})")
-    is_pf = kind != "bayes"
-    params: dict[str, Any] = {"sigma_deg": sigma_deg, "dt": dt}
-    m_j = t.int("subset_size", subset_size, min=1, what="int > 0")
-    if is_pf:
-        params["M"] = t.int("num_particles", 2000, min=1, what="int > 0")
-        params["M_j"] = m_j
-        if m_j > params["M"]:
-            where, n = t.where("subset_size"), params["M"]
-            raise ConfigError(f"{where}: expected <= num_particles ({n}), got {m_j}")
-    elif t.has("num_particles"):
-        raise ConfigError(f"{t.where('num_particles')}: not a parameter of a 'bayes' filter")
-    valid = set(defaults(kind)) - {"M", "M_j"}
-    for k, v in t.data.items():
-        if k not in t.used:
-            if k not in valid:
-                known = ", ".join(sorted(valid | {"kind", "key", "gossip_rate_hz", "subset_size"}
-                                         | ({"num_particles"} if is_pf else set())))
-                raise ConfigError(f"{t.where(k)}: unknown key (valid: {known})")
-            t.used.add(k)
-            params[k] = v
-    try:
-        resolve_params(kind, params)
-    except EstimatorConfigError as e:
-        msg = str(e)
-        bad = next((k for k in t.data if msg.startswith(f"{k}:")), None)
-        if bad is not None:
-            raise ConfigError(f"{t.where(bad)}{msg[len(bad):]}") from None
-        raise ConfigError(f"{t.path}: {msg}") from None
-    return FilterConfig(name, kind, key, m_j, rate, params)
-
-
 # --------------------------------------------------------------------------- entry points
 def parse_config(data: Mapping[str, Any], base_dir: Path | str = ".") -> AgentConfig:
     """Validate a parsed TOML mapping into an :class:`AgentConfig` (raises ConfigError)."""
     base = Path(base_dir)
     top = _Table(data, "")
-    step_rate = top.float("step_rate_hz", 10.0, **_POS)
-    gossip_rate = top.float("gossip_rate_hz", 2.0, **_POS)
-    subset_size = top.int("subset_size", 100, min=1, what="int > 0")
-    vehicle = _vehicle(top.table("vehicle"))
-    sensor = _sensor(top.table("sensor", {}), step_rate)
-    filters_t = top.table("filters", {})
-    filters = tuple(
-        _filter(name, filters_t.table(name), subset_size, gossip_rate, sensor.sigma_deg,
-                1.0 / step_rate)
-        for name in filters_t.data
-    )
-    filters_t.used.update(filters_t.data)
-    keys = [f.key for f in filters]
-    dup = next((k for k in keys if keys.count(k) > 1), None)
-    if dup is not None:
-        raise ConfigError(f"filters: two filters share the gossip key {dup!r}")
-    if vehicle.role == "agent" and not filters:
-        raise ConfigError("filters: an agent needs at least one filter ([filters.NAME])")
-    links_raw = top.raw("links", [])
-    if not isinstance(links_raw, list):
-        raise ConfigError("links: expected an array of tables ([[links]])")
-    links = []
-    for i, spec in enumerate(links_raw):
-        try:
-            links.append(parse_link_spec(spec, f"links[{i}]"))
-        except LinkSpecError as e:
-            raise ConfigError(str(e)) from None
+    notes: list[str] = []
+    for old, new in MOVED_TO_MISSION.items():
+        if top.has(old):
+            top.used.add(old)
+            notes.append(f"{old}: ignored, the mission sets it ({new})")
+    cache = top.path_("mission_cache", base, None)
     cfg = AgentConfig(
-        vehicle=vehicle,
+        vehicle=_vehicle(top.table("vehicle")),
         mavlink=_mavlink(top.table("mavlink"), base),
-        datum=_datum(top.table("datum")),
-        area=_area(top.table("area")),
         zenoh=_zenoh(top.table("zenoh", {}), base),
-        prefix=_prefix(top),
-        sensor=sensor,
-        filters=filters,
-        links=tuple(links),
-        step_rate_hz=step_rate,
-        gossip_rate_hz=gossip_rate,
-        subset_size=subset_size,
-        state_rate_hz=top.float("state_rate_hz", 5.0, **_POS),
-        health_rate_hz=top.float("health_rate_hz", 1.0, **_POS),
-        starved_after_s=top.float("starved_after_s", 2.0, **_POS),
+        prefix=_prefix(top, notes),
+        sensor=_sensor(top.table("sensor", {}), notes),
         run_dir=top.path_("run_dir", base, "runs/latest"),
+        mission_cache=cache,
         seed=top.int("seed", 0, min=0, what="int >= 0"),
+        deprecations=tuple(notes),
     )
     top.done()
     return cfg
 
 
-def _prefix(top: _Table) -> str:
-    fleet = top.table("fleet", {})
-    prefix = fleet.str("prefix", "pfleet")
+def _prefix(top: _Table, notes: list[str]) -> str:
+    if top.has("fleet"):
+        if top.has("mesh"):
+            raise ConfigError("fleet: the old spelling of [mesh]; give only [mesh]")
+        notes.append("fleet.prefix: deprecated spelling, use [mesh] prefix")
+        section = top.table("fleet")
+        top.used.add("mesh")
+    else:
+        section = top.table("mesh", {})
+    prefix = section.str("prefix", "pfleet")
     parts = prefix.split("/")
     if not all(_NAME_RE.match(p) for p in parts):
         raise ConfigError(
-            f"fleet.prefix: expected '/'-separated segments of letters, digits, '_', '-', "
-            f"got {prefix!r}"
+            f"{section.where('prefix')}: expected '/'-separated segments of letters, digits, "
+            f"'_', '-', got {prefix!r}"
         )
-    fleet.done()
+    section.done()
     return prefix
 
 

@@ -10,6 +10,7 @@ Driving it
 ::
 
     core = AgentCore(cfg)                        # cfg: agent.config.AgentConfig
+    v = core.on_mission(t, mission_id, version, document)   # -> MissionVerdict
     core.on_own_state(t, pos, heading)           # own vehicle (local frame, compass rad)
     core.on_peer_state(t, vehicle, pos)          # other vehicles (for the range model)
     core.on_target_truth(t, pos)                 # target's published state (simulated DoA)
@@ -19,21 +20,30 @@ Driving it
     core.set_dropout(active)                     # the paper's dropout command (forced)
     out = core.step(t)                           # -> StepOutput
 
+Until a mission is applied the core has no filters and every step is not ready. A
+mission (:meth:`AgentCore.on_mission`, the document of a :class:`protocol.Mission`) is
+validated at once (:func:`agent.applied.accept`; a refusal names the key at fault)
+and applied at the next step boundary: the filters and the simulated sensor are
+rebuilt from it (same seeds), their consensus and gossip clocks restart at that step,
+link-emulation rules in force stay. The same mission (id and version) again changes
+nothing. A target's core applies it at once (it has no steps).
+
 Inputs only buffer; every estimator update happens in :meth:`AgentCore.step`, so the
 *order of calls* (which the shell records with their times) fully determines the
 result. ``payload`` is what :meth:`Estimator.consensus_payload` returns: a (M_j, 2)
 array for particle filters, ``(tile indices, probabilities)`` for Bayes.
-``filter_key`` is the filter's gossip key (``[filters.NAME] key``, default ``NAME``):
-the name on the wire, so the same key on two agents means the same filter.
+``filter_key`` is the filter's gossip key (its mission name): the name on the wire, so
+the same key on two agents means the same filter.
 
 One step ``step(t)``
 --------------------
-1. Not ready (no own state yet): returns ``StepOutput(ready=False)``, nothing changes.
-   The first ready step is ``t0``: link specs from the config are activated at ``t0``
-   (their ``start`` counts from it) and every filter's consensus clock starts there.
+0. A mission accepted since the last step is applied (``StepOutput.mission`` says so).
+1. Not ready (no mission or no own state yet): returns ``StepOutput(ready=False)``.
+   A filter's consensus clock starts at its first ready step (``t0``, or the step
+   that applied its mission).
 2. Delayed consensus messages due at ``t`` are released by the link emulator.
 3. The simulated DoA sensor (``[sensor] kind = "simulated"``) samples if due.
-4. Per filter, in config order:
+4. Per filter, in mission order:
    a. dropout mode = forced (``set_dropout``) or ``dropout`` link specs active on the
       links from every peer that offered consensus within ``starved_after_s`` (any
       dropout spec into this agent when none did; reason ``"command"``), or no consensus
@@ -58,8 +68,8 @@ an unknown filter are refused; the rest pass the :class:`~agent.linkemu.LinkEmul
 by a later step) or drops (with the reason: the model's name). The verdict is
 returned so the shell counts and records it.
 
-A ``target`` role config has no filters and no sensor; its core does nothing useful
-(the target process does not create one).
+A ``target`` role config has no filters and no sensor; its core only holds the
+applied mission (the shell reads its datum and rates).
 """
 
 from __future__ import annotations
@@ -73,7 +83,8 @@ from typing import Any
 
 import numpy as np
 
-from agent.config import AgentConfig, FilterConfig
+from agent.applied import Applied, FilterConfig, MissionRefused, accept, effective_params
+from agent.config import AgentConfig
 from agent.estimators.api import Estimate, Estimator, EstimatorInputError, fuse_consensus
 from agent.geo import relative_to_global_bearing
 from agent.linkemu import LinkEmulator, LinkSpec, parse_link_spec
@@ -98,6 +109,15 @@ class ConsensusVerdict:
     accepted: bool  # queued for the next step, or delayed by the emulator
     reason: str | None = None  # drop reason: "self", "unknown_filter", or a link model name
     delayed_until: float | None = None  # when the emulator delays it
+
+
+@dataclass(frozen=True)
+class MissionVerdict:
+    """Fate of one offered mission (the shell acknowledges with it)."""
+
+    ok: bool
+    detail: str  # the ack's text: what runs now, or the refusal naming the key
+    new: bool = False  # accepted and not the one already running / pending
 
 
 @dataclass(frozen=True)
@@ -149,6 +169,7 @@ class StepOutput:
     filters: tuple[FilterOutput, ...] = ()
     released: int = 0  # delayed consensus messages released this step
     rejected: tuple[Rejection, ...] = ()
+    mission: tuple[str, int] | None = None  # (mission_id, version) applied at this step
 
 
 @dataclass
@@ -156,6 +177,7 @@ class _FilterSlot:
     cfg: FilterConfig
     est: Estimator
     pending: list[tuple[str, Any]] = field(default_factory=list)
+    start_t: float | None = None  # first ready step under this mission
     last_consensus_t: float | None = None
     next_gossip_t: float | None = None
     dropout: bool | None = None
@@ -175,27 +197,20 @@ class AgentCore:
     def __init__(
         self,
         cfg: AgentConfig,
+        mission: Applied | None = None,
         seed: int | None = None,
         estimator_factory: EstimatorFactory | None = None,
     ) -> None:
         self.cfg = cfg
         self.id = cfg.vehicle.id
         self.seed = cfg.seed if seed is None else int(seed)
-        factory = estimator_factory or _default_factory()
+        self._factory = estimator_factory or _default_factory()
+        self.applied: Applied | None = None
+        self._pending: Applied | None = None
         self._slots: dict[str, _FilterSlot] = {}
         self._by_key: dict[str, _FilterSlot] = {}
-        for fc in cfg.filters:
-            rng = np.random.default_rng([self.seed, 1, _crc(fc.name)])
-            est = factory(fc.kind, dict(fc.params), cfg.area, rng)
-            self._slots[fc.name] = self._by_key[fc.key] = _FilterSlot(fc, est)
-        s = cfg.sensor
+        self._effective: dict[str, dict[str, Any]] = {}
         self._sim: SimulatedDoa | None = None
-        if s.kind == "simulated" and cfg.is_agent:
-            sensor_seed = s.seed if s.seed is not None else self.seed
-            self._sim = SimulatedDoa(
-                s.sigma, s.rate_hz, np.random.default_rng([sensor_seed, 2]),
-                bias=s.bias, relative=s.relative, max_truth_age=s.max_truth_age_s,
-            )
         self.links = LinkEmulator(self.id, seed=self.seed)
         self._pos: np.ndarray | None = None
         self._heading: float = 0.0
@@ -206,6 +221,51 @@ class AgentCore:
         self._offered: dict[str, float] = {}  # sender -> last consensus offer (any fate)
         self._t0: float | None = None
         self._index = 0
+        if mission is not None:
+            self._switch(mission)
+
+    def _switch(self, ap: Applied) -> None:
+        """Run ``ap`` from now on: filters and simulated sensor rebuilt (same seeds)."""
+        self.applied, self._pending = ap, None
+        self._slots, self._by_key = {}, {}
+        for fc in ap.filters:
+            rng = np.random.default_rng([self.seed, 1, _crc(fc.name)])
+            est = self._factory(fc.kind, dict(fc.params), ap.area, rng)
+            self._slots[fc.name] = self._by_key[fc.key] = _FilterSlot(fc, est)
+        self._effective = {fc.name: effective_params(fc) for fc in ap.filters}
+        s = self.cfg.sensor
+        self._sim = None
+        if s.kind == "simulated" and self.cfg.is_agent:
+            sensor_seed = s.seed if s.seed is not None else self.seed
+            self._sim = SimulatedDoa(
+                math.radians(ap.sigma_deg), ap.bearing_hz,
+                np.random.default_rng([sensor_seed, 2]), bias=s.bias, relative=s.relative,
+                max_truth_age=s.max_truth_age_s,
+            )
+
+    @property
+    def accepted(self) -> Applied | None:
+        """The last accepted mission: pending (applied at the next step) or running."""
+        return self._pending or self.applied
+
+    def on_mission(self, t: float, mission_id: str, version: int,
+                   document: Mapping[str, Any]) -> MissionVerdict:
+        """A mission offered at ``t``: validated now, applied at the next step boundary."""
+        ident = (mission_id, int(version))
+        for ap in (self._pending, self.applied):
+            if ap is not None and (ap.mission_id, ap.version) == ident:
+                return MissionVerdict(True, f"mission {mission_id} v{version} running")
+        try:
+            ap = accept(self.cfg, mission_id, version, document)
+        except MissionRefused as e:
+            return MissionVerdict(False, f"mission {mission_id} v{version} refused: {e}")
+        if self.cfg.is_agent:
+            self._pending = ap
+            when = "at the next step"
+        else:
+            self._switch(ap)
+            when = "now"
+        return MissionVerdict(True, f"mission {mission_id} v{version} applied {when}", True)
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -309,35 +369,39 @@ class AgentCore:
     # ------------------------------------------------------------------ step
     def _last_consensus(self, slot: _FilterSlot) -> float | None:
         """When ``slot`` last applied a consensus (``t0`` if never; None before ``t0``)."""
-        return slot.last_consensus_t if slot.last_consensus_t is not None else self._t0
+        return slot.last_consensus_t if slot.last_consensus_t is not None else slot.start_t
 
     def _dropout(self, slot: _FilterSlot, t: float) -> str | None:
         if self._forced:
             return "forced"
-        recent = [s for s, last in self._offered.items() if t - last <= self.cfg.starved_after_s]
+        assert self.applied is not None
+        starved_after = self.applied.starved_after_s
+        recent = [s for s, last in self._offered.items() if t - last <= starved_after]
         if self.links.dropout_active(t, recent):
             return "command"
         last = self._last_consensus(slot)
-        if last is not None and t - last > self.cfg.starved_after_s:
+        if last is not None and t - last > starved_after:
             return "starved"
         return None
 
-    def _start(self, t: float) -> None:
-        self._t0 = t
-        for spec in self.cfg.links:
-            self.links.add(spec, t)
-        for slot in self._slots.values():
-            slot.next_gossip_t = t
-
     def step(self, t: float) -> StepOutput:
         """One filter step at ``t`` (see module docstring for the order)."""
-        if self._pos is None:
-            return StepOutput(t, -1, False)
+        switched = None
+        if self._pending is not None:
+            self._switch(self._pending)
+            assert self.applied is not None
+            switched = (self.applied.mission_id, self.applied.version)
+        if self._pos is None or self.applied is None:
+            return StepOutput(t, -1, False, mission=switched)
         if self._t0 is None:
-            self._start(t)
+            self._t0 = t
+        for slot in self._slots.values():
+            if slot.start_t is None:
+                slot.start_t = slot.next_gossip_t = t
         released = self.links.release(t)
         for _due, sender, (key, payload) in released:
-            self._by_key[key].pending.append((sender, payload))
+            if key in self._by_key:  # a filter of an earlier mission is gone
+                self._by_key[key].pending.append((sender, payload))
         if self._sim is not None:
             r = self._sim.sample(t, self._pos, self._heading, self._truth, self._truth_t)
             if r is not None:
@@ -377,18 +441,18 @@ class AgentCore:
                 reason, tuple(senders), gossip, float(self._last_consensus(slot)),
             ))
         out = StepOutput(t, self._index, True, self._pos.copy(), bearings, tuple(outputs),
-                         len(released), tuple(rejected))
+                         len(released), tuple(rejected), switched)
         self._index += 1
         return out
 
     # ------------------------------------------------------------------ health
     def filter_health(self, t: float) -> dict[str, dict[str, Any]]:
-        """Plain-dict state of every filter (for the Health message)."""
+        """Plain-dict state and effective parameters of every filter (for Health)."""
         out = {}
         for name, slot in self._slots.items():
             last = self._last_consensus(slot)
             out[name] = {
-                "kind": slot.cfg.kind,
+                **self._effective[name],
                 "dropout": bool(slot.dropout),
                 "consensus_age": None if last is None else round(t - last, 3),
                 "applied": slot.applied_total,

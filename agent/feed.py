@@ -22,11 +22,17 @@ topic                                  message             core call
                                                            time, with the pose aligned to
                                                            it; ``relative`` if set)
 ``local/{self}/dropout``               {"active": bool}    ``set_dropout(active)``
+``local/{self}/mission``               Mission             ``on_mission(t, id, version,
+                                                           document)`` (from the mesh or,
+                                                           at start, the on-disk cache)
 ``local/{self}/step``                  {"t_ns": ns}        ``step(t)``
 =====================================  ==================  ================================
 
 ``P`` is the fleet prefix. ``t`` is the record's log time (seconds). Anything else
-on the log (the agent's own publications, drops, health) is output, not input.
+on the log (the agent's own publications, drops, health, ``mission_applied``) is
+output, not input. The Mission as received on ``P/{self|all}/cmd/mission`` is recorded
+too, but it is the ``local/{self}/mission`` record that drives the core (a re-sent
+mission is recorded once there, when handed to the core).
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ from protocol.messages import (
     Bearing,
     LinkCommand,
     Message,
+    Mission,
     ParticleSubset,
     TileMessage,
     VehicleState,
@@ -52,10 +59,12 @@ LOCAL_STEP = "step"
 LOCAL_OWN_STATE = "own_state"
 LOCAL_BEARING = "bearing"
 LOCAL_DROPOUT = "dropout"
+LOCAL_MISSION = "mission"
 #: Outputs recorded only locally.
 LOCAL_DROP = "drop"  # {"sender", "filter", "reason", "kind"}: a consensus message the core refused
 LOCAL_REJECT = "reject"  # {"key", "kind", "error", "size"}: a payload that failed validation
 LOCAL_STEP_OUT = "step_out"  # per step: index, released, applied, dropout, rejected
+LOCAL_MISSION_APPLIED = "mission_applied"  # {"mission_id", "version", "index"}: the switch
 
 
 def local_topic(vehicle: str, name: str) -> str:
@@ -127,4 +136,6 @@ def feed_local(core: AgentCore, name: str, value: Any, t: float) -> Any:
     if name == LOCAL_DROPOUT:
         core.set_dropout(bool(value["active"]))
         return None
+    if name == LOCAL_MISSION and isinstance(value, Mission):
+        return core.on_mission(t, value.mission_id, value.version, value.document)
     return None

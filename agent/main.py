@@ -46,11 +46,15 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"pfleet agent: {args.config}: {e}", file=sys.stderr)
         return 2
+    for note in cfg.deprecations:
+        print(f"pfleet agent: {args.config}: warning: {note}", file=sys.stderr)
     if args.run_dir is not None:
         cfg = replace(cfg, run_dir=Path(args.run_dir))
     if args.check:
+        from agent.preflight import cached_mission_text
+
         print(f"{args.config}: ok ({cfg.vehicle.role} {cfg.vehicle.id}, "
-              f"{len(cfg.filters)} filter(s))")
+              f"{cached_mission_text(cfg)})")
         return 0
     from agent.node import AgentNode  # zenoh/pymavlink only when running
 

@@ -6,7 +6,9 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
 
 * drains the inbox: peer states / ground truth / gossip / link commands are fed to the
   core (:func:`agent.feed.feed`) and recorded with the time passed to the core; vehicle
-  commands go to the worker; missions are acknowledged; bad payloads are counted,
+  commands go to the worker; missions are handed to the core (:mod:`agent.applied`
+  validates them), acknowledged with its verdict and, when new, cached on disk
+  (:mod:`agent.mission_cache`; the cached one is handed over at start); bad payloads are counted,
   logged (rate-limited) and recorded (rate-limited) under ``local/{id}/reject``;
 * every ``1 / step_rate_hz``: own state from the autopilot -> core, ``core.step(t)``,
   then publishes and records bearings, estimates and due gossip; a step that starts
@@ -14,7 +16,10 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
 * every ``1 / state_rate_hz``: publishes the vehicle's state (the target's is the ground
   truth); every ``1 / health_rate_hz``: a Health message.
 
-A ``target`` process runs the same loop without a core: state, commands, health.
+A ``target`` process runs the same loop with a core that never steps (it holds the
+mission): state, commands, health. Rates and the datum are the applied mission's;
+until there is one the agent steps (not ready) at 10 Hz, publishes state (east/north
+0, lat/lon true) and health, refuses vehicle commands and waits.
 Times are Unix nanoseconds from one ``time.time_ns()`` read per event; the core gets
 ``t = ns / 1e9`` and the record gets ``ns``, so replay recomputes the same float.
 """
@@ -30,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.applied import describe
 from agent.commands import CommandRunner
 from agent.config import AgentConfig
 from agent.core import AgentCore, StepOutput
@@ -37,6 +43,8 @@ from agent.doa_shell import RealSensor
 from agent.feed import (
     LOCAL_BEARING,
     LOCAL_DROP,
+    LOCAL_MISSION,
+    LOCAL_MISSION_APPLIED,
     LOCAL_OWN_STATE,
     LOCAL_REJECT,
     LOCAL_STEP,
@@ -45,6 +53,7 @@ from agent.feed import (
     local_topic,
 )
 from agent.geo import LocalFrame
+from agent.mission_cache import load_cached, store
 from agent.publish import step_messages
 from protocol.codec import encode
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
@@ -123,7 +132,7 @@ def zenoh_spec(cfg: AgentConfig) -> dict[str, Any]:
             "multicast_scouting": z.multicast_scouting}
 
 
-def vehicle_link(cfg: AgentConfig, frame: LocalFrame) -> Any:
+def vehicle_link(cfg: AgentConfig, frame: LocalFrame | None) -> Any:
     """The (not yet started) :class:`agent.vehicle_link.VehicleLink` of ``cfg.mavlink``."""
     from agent.vehicle_link import VehicleLink
 
@@ -143,8 +152,8 @@ class AgentNode:
         self.role = cfg.vehicle.role
         self.stop = stop
         self.keys = Keys(cfg.prefix)
-        self.frame = LocalFrame(cfg.datum.lat, cfg.datum.lon)
-        self.core: AgentCore | None = AgentCore(cfg) if cfg.is_agent else None
+        self.frame: LocalFrame | None = None  # the applied mission's datum
+        self.core = AgentCore(cfg)
         self.counters = Counters()
         self.inbox = Inbox(maxlen=10_000, keep_rejected=True)
         self.overruns = 0
@@ -224,13 +233,12 @@ class AgentNode:
         if isinstance(msg, Mission):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self.counters.inc("commands.mission")
-            self._ack(msg.mission_id, True, f"mission {msg.mission_id} v{msg.version} noted",
-                      t_ns)
+            self._mission(msg, t_ns)
             return
         if isinstance(msg, LinkCommand):
             self._link_command(item, msg, t_ns)
             return
-        if self.core is None:
+        if not self.cfg.is_agent:
             return  # a target consumes nothing else
         self._record(item.key, item.payload, t_ns, item.recv_time_ns)
         fed = feed(self.core, self.keys, item.key, msg, t)
@@ -244,10 +252,38 @@ class AgentNode:
                     "sender": fed.sender, "filter": fed.filter, "reason": fed.verdict.reason,
                     "kind": kind}, t_ns)
 
+    def _mission(self, msg: Mission, t_ns: int, cached: bool = False) -> None:
+        """Hand a mission to the core (recorded as its input), ack it, cache a new one."""
+        self._record(local_topic(self.id, LOCAL_MISSION), msg, t_ns)
+        v = self.core.on_mission(t_ns / 1e9, msg.mission_id, msg.version, msg.document)
+        if not v.ok:
+            self.counters.inc("commands.mission_refused")
+            log.warning("%s", v.detail)
+        if not cached:
+            self._ack(msg.mission_id, v.ok, v.detail, t_ns)
+        if v.new and not cached:
+            try:
+                store(self.cfg.mission_cache_path, msg)
+            except OSError as e:
+                self.counters.inc("errors.mission_cache")
+                log.warning("cannot cache the mission in %s: %s", self.cfg.mission_cache_path, e)
+        if v.new and not self.cfg.is_agent:
+            self._use_frame()
+
+    def _use_frame(self) -> None:
+        """The applied mission's datum becomes the frame of the vehicle link and commands."""
+        ap = self.core.applied
+        if ap is not None and self._vehicle is not None and self._runner is not None:
+            self.frame = self._vehicle.frame = self._runner.frame = ap.frame
+            log.info("running mission %s v%d", ap.mission_id, ap.version)
+
     def _vehicle_command(self, cmd: VehicleCommand, t_ns: int) -> None:
         if cmd.target not in (self.id, "all"):
             return
         self.counters.inc("commands.vehicle")
+        if self.frame is None:
+            self._ack(cmd.command_id, False, "no mission yet (no datum to place it)", t_ns)
+            return
         assert self._runner is not None
         earlier = self._runner.submit(cmd)
         if earlier is not None:
@@ -261,7 +297,7 @@ class AgentNode:
             self.counters.inc("commands.duplicate")
             self._ack(msg.command_id, *done, t_ns)
             return
-        if self.core is None:
+        if not self.cfg.is_agent:
             result = (True, "target: no link emulator (ignored)")
         else:
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
@@ -296,7 +332,6 @@ class AgentNode:
         )
 
     def _step(self, t_ns: int) -> None:
-        assert self.core is not None
         t = t_ns / 1e9
         own = self._own_state_msg(t_ns)
         if own is not None and not own.stale:
@@ -308,6 +343,10 @@ class AgentNode:
             self._poll_sensor(t_ns, link_ok=own is not None and not own.stale)
         self._record(local_topic(self.id, LOCAL_STEP), {"t_ns": t_ns}, t_ns)
         out = self.core.step(t)
+        if out.mission is not None:
+            self._record(local_topic(self.id, LOCAL_MISSION_APPLIED), {
+                "mission_id": out.mission[0], "version": out.mission[1], "t_ns": t_ns}, t_ns)
+            self._use_frame()
         if not out.ready:
             self.counters.inc("steps.not_ready")
             return
@@ -354,11 +393,11 @@ class AgentNode:
                 c[f"mavlink.{k}"] = v
         if self._log is not None:
             c["log.records"] = self._log.count
-        if self.core is not None:
+        if self.cfg.is_agent:
             c["linkemu.queued"] = self.core.links.queued
         st = self._vehicle.state()
         age = None if st is None else max(0.0, time.monotonic() - st.position_time)
-        filters = {} if self.core is None else self.core.filter_health(t_ns / 1e9)
+        filters = self.core.filter_health(t_ns / 1e9)
         sensor = {}
         if self._sensor is not None:
             c.update(self._sensor.counters())
@@ -366,7 +405,7 @@ class AgentNode:
         peer_counters, peers = self.peers.health(t_ns)
         c.update(peer_counters)
         msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters,
-                     sensor=sensor, peers=peers)
+                     sensor=sensor, peers=peers, mission=describe(self.core.applied))
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
@@ -374,7 +413,7 @@ class AgentNode:
         k = self.keys
         for key in k.commands_for(self.id):
             self._mesh.subscribe(key, self.inbox)
-        if self.core is not None:
+        if self.cfg.is_agent:
             self._mesh.subscribe(k.state(), self.inbox)
             self._mesh.subscribe(k.particles(), self.inbox)
             self._mesh.subscribe(k.tiles(), self.inbox)
@@ -394,8 +433,14 @@ class AgentNode:
         stack.callback(self._vehicle.close)
         self._runner = CommandRunner(self._vehicle, self.frame)
         stack.callback(self._runner.close)
+        cached, why = load_cached(cfg.mission_cache_path)
+        if why is not None:
+            log.warning("mission cache ignored: %s", why)
+        if cached is not None:
+            self._mission(cached, time.time_ns(), cached=True)
         if cfg.is_agent and cfg.sensor.kind in ("driver", "krakensdr", "net"):
-            self._sensor = RealSensor(cfg.sensor, step_rate_hz=cfg.step_rate_hz)
+            # the pose history is sized for the default 10 Hz step (a mission may differ)
+            self._sensor = RealSensor(cfg.sensor)
             stack.callback(self._sensor.close)
         self._subscribe()
         self._mesh.watch_liveliness(self.keys.liveliness(), self.inbox)
@@ -421,19 +466,24 @@ class AgentNode:
             if self._reject_log.allow(f"error.{what}", time.monotonic()):
                 log.exception("unexpected error in %s (counted as errors.%s)", what, what)
 
+    def _rates_ns(self) -> tuple[int, int, int]:
+        """Step, state and health periods of the applied mission (10, 5, 1 Hz before)."""
+        ap = self.core.applied
+        hz = (10.0, 5.0, 1.0) if ap is None else (
+            ap.step_rate_hz, ap.state_rate_hz, ap.health_rate_hz)
+        return tuple(int(round(1e9 / x)) for x in hz)  # type: ignore[return-value]
+
     def _loop(self) -> None:
-        cfg = self.cfg
-        step_ns = int(round(1e9 / cfg.step_rate_hz))
-        state_ns = int(round(1e9 / cfg.state_rate_hz))
-        health_ns = int(round(1e9 / cfg.health_rate_hz))
+        step_ns, state_ns, health_ns = self._rates_ns()
         now = time.time_ns()
         next_step, next_state, next_health = now, now, now + health_ns
         while not self.stop.is_set():
+            step_ns, state_ns, health_ns = self._rates_ns()
             for item in self.inbox.drain(_DRAIN_BATCH):
                 self._guarded("handle", self._handle, item)
             self._command_results()
             now = time.time_ns()
-            if self.core is not None and now >= next_step:
+            if self.cfg.is_agent and now >= next_step:
                 if now - next_step > step_ns:
                     self.overruns += 1
                     next_step = now
@@ -449,7 +499,7 @@ class AgentNode:
                 self._health(now)
                 next_health = max(next_health + health_ns, now)
             deadline = min(next_state, next_health)
-            if self.core is not None:
+            if self.cfg.is_agent:
                 deadline = min(deadline, next_step)
             wait = (deadline - time.time_ns()) / 1e9
             if wait > 0:

@@ -337,14 +337,23 @@ def nearest_existing(path: Path) -> Path:
     return p
 
 
+def cached_mission_text(cfg: Any) -> str:
+    """What the vehicle would run at start without a base station."""
+    from agent.mission_cache import load_cached
+
+    msg, why = load_cached(cfg.mission_cache_path)
+    if msg is not None:
+        return f"cached mission {msg.mission_id} v{msg.version}"
+    return f"no cached mission ({why})" if why else "no cached mission: waits for the base"
+
+
 # =============================================================================== shell
 def _gather_autopilot(cfg: Any, a: argparse.Namespace) -> list[Check]:
-    from agent.geo import LocalFrame
     from agent.node import vehicle_link
     from agent.vehicle_link import VehicleLinkError, VehicleLinkTimeout
 
     m = cfg.mavlink
-    link = vehicle_link(cfg, LocalFrame(cfg.datum.lat, cfg.datum.lon))
+    link = vehicle_link(cfg, None)  # heartbeat and fix only: no mission frame needed
     out: list[Check] = []
     try:
         try:
@@ -461,9 +470,8 @@ def gather(a: argparse.Namespace) -> list[Check]:
     except ConfigError as e:
         first = check_config(a.config, str(e).removeprefix(f"{a.config}: "))
         return [first] + [Check(n, SKIP, "config invalid") for n in CHECKS[1:]]
-    n = len(cfg.filters)
     checks = [check_config(a.config, None, f"{cfg.vehicle.role} {cfg.vehicle.id}, "
-                                           f"{n} filter{'s' if n != 1 else ''}")]
+                                           f"{cached_mission_text(cfg)}")]
     if {"heartbeat", "gps"} - skip:
         got = _gather_autopilot(cfg, a)
         checks += [c if c.name not in skip else Check(c.name, SKIP, "--skip") for c in got]

@@ -7,7 +7,7 @@ extra link specs, e.g. an injected dropout) and yields each step's output. With 
 injection the outputs equal the recorded ones bit for bit (``tests/test_agent_live``).
 
 Only records of this vehicle's inputs are fed: ``local/{id}/{own_state,bearing,
-dropout,step}``, other vehicles' ``state`` and gossip, and link commands addressed to
+dropout,mission,step}``, other vehicles' ``state`` and gossip, and link commands addressed to
 this vehicle or ``all``. The agent's own publications and ``local/{id}/drop`` etc. are
 outputs and are skipped.
 """
@@ -23,6 +23,7 @@ from agent.core import AgentCore, StepOutput
 from agent.feed import (
     LOCAL_BEARING,
     LOCAL_DROPOUT,
+    LOCAL_MISSION,
     LOCAL_OWN_STATE,
     LOCAL_STEP,
     feed,
@@ -32,7 +33,7 @@ from agent.linkemu import LinkSpec
 from protocol.keys import Keys
 from protocol.log import LogRecord, read_log
 
-_LOCAL_INPUTS = (LOCAL_OWN_STATE, LOCAL_BEARING, LOCAL_DROPOUT, LOCAL_STEP)
+_LOCAL_INPUTS = (LOCAL_OWN_STATE, LOCAL_BEARING, LOCAL_DROPOUT, LOCAL_MISSION, LOCAL_STEP)
 _MESH_INPUTS = ("state", "particles", "tiles", "cmd/link")
 
 
@@ -64,7 +65,7 @@ def replay(
 ) -> Iterator[StepOutput]:
     """Re-run ``cfg``'s core on its log; ``extra_links``: ``(t, spec)`` added at time t."""
     keys = Keys(cfg.prefix)
-    core = AgentCore(replace(cfg), seed=seed)
+    core = AgentCore(replace(cfg), seed=seed)  # its missions come from the log
     pending = sorted(extra_links, key=lambda x: x[0])
     local = f"local/{cfg.vehicle.id}/"
     for rec in core_inputs(path, keys, cfg.vehicle.id):

@@ -351,6 +351,7 @@ class Health(Message):
     filters: dict = field(default_factory=dict)  # filter name -> plain dict of its state
     sensor: dict = field(default_factory=dict)  # real DoA sensor: kind, link, latency
     peers: dict = field(default_factory=dict)  # peer id -> plain dict (protocol/peers.py)
+    mission: dict = field(default_factory=dict)  # applied mission {name, id, version}; {} none
 
     def __post_init__(self) -> None:
         self._set("process", c.ident("process", self.process))
@@ -367,6 +368,7 @@ class Health(Message):
                     raise MessageError(f"{name}.{k}: expected a map")
             self._set(name, d)
         self._set("sensor", c.plain_dict("sensor", self.sensor))
+        self._set("mission", c.plain_dict("mission", self.mission))
 
 
 #: wire type name -> class

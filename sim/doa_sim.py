@@ -260,10 +260,9 @@ class LoopbackSensor:
                    udp_ports={a: free_port(socket.SOCK_DGRAM) for a in agents})
 
     def configure(self, cfg: dict[str, Any], vid: str) -> dict[str, Any]:
-        """Agent ``vid``'s config with the real driver as its sensor. Its state is
-        published at the bearing rate (one simulated reading per published state)."""
+        """Agent ``vid``'s config with the real driver as its sensor (its state is published
+        at the bearing rate: the mission's ``state_hz``, set by ``pfleet loopback``)."""
         cfg = dict(cfg)
-        cfg["state_rate_hz"] = max(float(cfg.get("state_rate_hz", 5.0)), self.bearing_hz)
         sensor: dict[str, Any] = {"kind": self.kind, "sigma_deg": self.sigma_deg,
                                   "max_age_s": 1.0}
         if self.kind == "krakensdr":

@@ -290,8 +290,9 @@ def write_run(run_dir: str | Path, sim: SimRun, mission_file: str | Path,
             sender_first = {a: next(b for b in sim.agents if b != a) for a in sim.agents}
             rp = Replayer(inputs_from_sim(sim), seed=sim.seed if seed is None else seed,
                           particles=particles, on_step=on_step, on_consensus=on_consensus)
-            totals = {f.name: int(f.params.get("M", 0))
-                      for f in rp.cores[sim.agents[0]].cfg.filters}
+            applied = rp.cores[sim.agents[0]].applied
+            assert applied is not None
+            totals = {f.name: int(f.params.get("M", 0)) for f in applied.filters}
             rp.run_until()
     finally:
         for w in writers.values():

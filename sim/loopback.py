@@ -43,7 +43,7 @@ from basestation import tomlw
 from basestation.summary import summarize, table
 from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
-from sim.missions import agent_config as mission_agent_config
+from sim.missions import vehicle_config, with_particles
 
 GRACE_S = 3.0  # SIGTERM -> SIGKILL (for up to 12 processes; 0.25 s more per process beyond)
 STARTUP_S = 1.0  # vehicle sims first, then the vehicle processes, then the base station
@@ -110,15 +110,15 @@ def parse_schedule(text: str, agents: list[str]) -> tuple[LinkSpec, ...]:
 
 
 def agent_config(m: Mission, vid: str, run_dir: Path, mav_port: int, listen: str,
-                 connect: list[str], seed: int, particles: int | None) -> dict[str, Any]:
-    """The ``pfleet agent`` config (agent/config.py schema) of vehicle ``vid``."""
-    cfg = mission_agent_config(m, vid, seed, particles)
+                 connect: list[str], seed: int) -> dict[str, Any]:
+    """The ``pfleet agent`` config of vehicle ``vid``, in exactly the field form
+    (``agent/config.py``: the vehicle only; the base station sends the mission)."""
+    cfg = vehicle_config(m, vid, seed, sensor_seed=seed + 1000)
     cfg["run_dir"] = str(run_dir)
+    cfg["mission_cache"] = str(run_dir / "cache" / f"{vid}.mission")
     cfg["mavlink"] = {"endpoint": f"udpin:127.0.0.1:{mav_port}"}
     cfg["zenoh"] = {"mode": "peer", "listen": [listen], "connect": connect,
                     "multicast_scouting": False}
-    if "sensor" in cfg:
-        cfg["sensor"] = {"kind": "simulated", **cfg["sensor"], "seed": seed + 1000}
     return cfg
 
 
@@ -130,8 +130,16 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
          duration: float, sensor: str = "simulated") -> Fleet:
     """Write configs and the mission into ``run_dir``; the processes to start (not started).
 
-    ``sensor`` ``krakensdr`` / ``net``: the agents read their bearings through that real
-    driver from one ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them."""
+    ``particles`` goes into the mission (every particle filter's ``num_particles``): the
+    agents run what the base station sends, nothing else. ``sensor`` ``krakensdr`` /
+    ``net``: the agents read their bearings through that real driver from one
+    ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them; the mission
+    then publishes states at least at the bearing rate (one reading per state)."""
+    m = with_particles(m, particles)
+    if sensor != "simulated":
+        a = m.agent
+        m = dataclasses.replace(m, agent=dataclasses.replace(
+            a, state_hz=max(a.state_hz, a.bearing_hz)))
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config").mkdir(exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
@@ -156,8 +164,7 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             "--heading", f"{v.heading_deg % 360.0:.1f}", "--seed", str(seed + i),
             "--log-level", "WARNING"), logs / f"sim-{v.id}.log", "vehicle-sim"))
         others = [e for n, e in fleet.endpoints.items() if n != v.id]
-        cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id], others, seed + 10 * i,
-                           particles)
+        cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id], others, seed + 10 * i)
         if real is not None and v.role == "agent":
             cfg = real.configure(cfg, v.id)
         cfg_path = run_dir / "config" / f"{v.id}.toml"

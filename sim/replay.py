@@ -40,11 +40,23 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.applied import applied
 from agent.config import AgentConfig, parse_config
 from agent.core import AgentCore, StepOutput
-from agent.mission import FilterSpec, Mission
+from agent.feed import (
+    LOCAL_BEARING,
+    LOCAL_MISSION,
+    LOCAL_MISSION_APPLIED,
+    LOCAL_OWN_STATE,
+    feed,
+    feed_local,
+    local_topic,
+)
+from agent.mission import FilterSpec, Mission, from_dict
 from agent.mission import load as load_mission_file
-from sim.missions import agent_config as mission_agent_config
+from protocol.keys import Keys
+from protocol.messages import Bearing, VehicleState
+from sim.missions import vehicle_config, with_filters, with_particles
 
 # --------------------------------------------------------------------------- inputs
 
@@ -109,8 +121,34 @@ def inputs_from_sim(sim, name: str = "generated", path: str = "") -> RunInputs:
                      mission_number(sim.mission))
 
 
+def recorded_mission(run_dir: str | Path) -> Mission | None:
+    """The mission the vehicles of a run really ran: the first one an agent applied, as
+    recorded in its log (``local/<id>/mission`` + ``local/<id>/mission_applied``);
+    None for logs without (older runs, ``pfleet generate``). A mid-run switch is replayed
+    exactly by :func:`agent.replaylog.replay` on that agent's log."""
+    from protocol.log import read_log
+    from protocol.messages import Mission as MissionMsg
+
+    for p in sorted(Path(run_dir).glob("*.mcap")):
+        vid = p.stem
+        topics = [local_topic(vid, LOCAL_MISSION), local_topic(vid, LOCAL_MISSION_APPLIED)]
+        docs: dict[tuple[str, int], dict] = {}
+        for rec in read_log(p, topics=topics):
+            if isinstance(rec.message, MissionMsg):
+                docs.setdefault((rec.message.mission_id, rec.message.version),
+                                rec.message.document)
+            elif rec.topic == topics[1] and isinstance(rec.data, dict):
+                key = (rec.data.get("mission_id"), rec.data.get("version"))
+                if key in docs:
+                    return from_dict(docs[key])
+    return None
+
+
 def load_run(run_dir: str | Path) -> RunInputs:
-    """Read ``RUN_DIR/mission.toml`` and every ``RUN_DIR/<agent>.mcap``.
+    """Read the run's mission and every ``RUN_DIR/<agent>.mcap``.
+
+    The mission is the one the agents recorded running (:func:`recorded_mission`), else
+    ``RUN_DIR/mission.toml``.
 
     Topic-agnostic: an agent's own states are the VehicleState messages with
     ``vehicle == <agent>`` (those on ``local/<agent>/own_state``, what the live core was
@@ -123,7 +161,7 @@ def load_run(run_dir: str | Path) -> RunInputs:
     from protocol.messages import Bearing, VehicleState
 
     rd = Path(run_dir)
-    mission = load_mission_file(rd / "mission.toml")
+    mission = recorded_mission(rd) or load_mission_file(rd / "mission.toml")
     target = mission.target.id
     raw: dict[str, dict[str, list]] = {}
     truth: dict[float, tuple[float, float]] = {}
@@ -206,15 +244,24 @@ def load_schedule(path: str | Path) -> list[dict]:
 # --------------------------------------------------------------------------- cores
 
 
-def agent_config(mission: Mission, agent: str, filters: Sequence[FilterSpec], seed: int,
-                 particles: int | None = None) -> AgentConfig:
-    """The :class:`AgentConfig` a replay core runs with: the mission's filters, rates
-    and area (:func:`sim.missions.agent_config`); sensor ``none`` (recorded bearings are
-    fed); no network."""
-    data = mission_agent_config(mission, agent, seed, particles, filters)
-    data["sensor"] = {"kind": "none", **data.get("sensor", {})}
+def agent_config(mission: Mission, agent: str, seed: int) -> AgentConfig:
+    """The vehicle config a replay core runs with (:func:`sim.missions.vehicle_config`):
+    sensor ``none`` (recorded bearings are fed); no network."""
+    data = vehicle_config(mission, agent, seed, sensor="none")
     data["mavlink"] = {"endpoint": "replay"}
     return parse_config(data)
+
+
+def replay_mission(mission: Mission, filters: Sequence[FilterSpec] | None = None,
+                   particles: int | None = None) -> Mission:
+    """The mission a replay runs: ``filters`` only (None: all), ``particles`` per PF."""
+    return with_particles(with_filters(mission, filters), particles)
+
+
+def agent_core(mission: Mission, agent: str, seed: int) -> AgentCore:
+    """A replay core of ``agent`` running ``mission`` (applied from its first step)."""
+    cfg = agent_config(mission, agent, seed)
+    return AgentCore(cfg, applied(cfg, mission))
 
 
 def select_filters(mission: Mission, names: Sequence[str] | None) -> list[FilterSpec]:
@@ -283,11 +330,11 @@ class Replayer:
                  duration: float | None = None, on_step: Hook | None = None,
                  on_consensus: Callable[[float, str, str, str, object], None] | None = None
                  ) -> None:
-        mission = inputs.mission
-        fs = list(mission.agent.filters) if filters is None else list(filters)
+        mission = replay_mission(inputs.mission, filters, particles)
+        fs = list(mission.agent.filters)
+        self.mission = mission
         self.ids = tuple(sorted(inputs.agents))
-        self.cores = {a: AgentCore(agent_config(mission, a, fs, agent_seed(seed, a), particles))
-                      for a in self.ids}
+        self.cores = {a: agent_core(mission, a, agent_seed(seed, a)) for a in self.ids}
         self.dt = 1.0 / mission.agent.step_hz
         end = inputs.duration if duration is None else min(duration, inputs.duration)
         n = int(math.floor(end / self.dt + 1e-9)) + 1
@@ -301,6 +348,7 @@ class Replayer:
                 self.res.tiled[a, f] = np.full((n, 2), np.nan)
                 self.res.cov[a, f] = np.full((n, 2, 2), np.nan)
                 self.res.dropout[a, f] = np.zeros(n, dtype=bool)
+        self.keys = Keys(mission.prefix)
         self.queues = {a: _events(inputs, a) for a in self.ids}  # shared by forks
         self.heads = dict.fromkeys(self.ids, 0)
         self.k = 0
@@ -349,7 +397,7 @@ class Replayer:
             for a in ids:
                 q, i, core = self.queues[a], self.heads[a], cores[a]
                 while i < len(q) and q[i][0] <= t + 1e-9:
-                    _feed(core, q[i])
+                    _feed(core, self.keys, q[i])
                     i += 1
                 self.heads[a] = i
             outs = {a: cores[a].step(t) for a in ids}
@@ -394,33 +442,45 @@ def replay(inputs: RunInputs, filters: Sequence[FilterSpec] | None = None, *,
 
 
 def _events(inputs: RunInputs, agent: str) -> list[tuple]:
-    """(t, order, kind, data...) inputs of ``agent``'s core, time-sorted (stable)."""
+    """``(t, order, topic, message)`` inputs of ``agent``'s core, time-sorted (stable).
+
+    The messages are what the live agent would have received or recorded (own state
+    on ``local/<agent>/own_state``, peers' and the target's states on their mesh keys,
+    bearings on ``local/<agent>/bearing``), so :func:`agent.feed.feed` /
+    :func:`agent.feed.feed_local` apply them exactly as live. Synthesised states carry
+    lat/lon 0 (the core uses east/north only).
+    """
+    keys = Keys(inputs.mission.prefix)
+    roles = {inputs.target: "target", **dict.fromkeys(inputs.agents, "agent")}
+
+    def state(vid: str, t: float, p: np.ndarray, heading: float = 0.0) -> VehicleState:
+        return VehicleState(vid, roles[vid], t, float(p[0]), float(p[1]), 0.0, 0.0, heading)
+
     ev: list[tuple] = []
     a = inputs.agents[agent]
+    own = local_topic(agent, LOCAL_OWN_STATE)
     for t, p, h in zip(a.state_t, a.state_pos, a.state_heading, strict=True):
-        ev.append((float(t), 0, "own", p, float(h)))
+        ev.append((float(t), 0, own, state(agent, float(t), p, float(h))))
     for other, b in inputs.agents.items():
         if other != agent:
             for t, p in zip(b.state_t, b.state_pos, strict=True):
-                ev.append((float(t), 1, "peer", other, p))
+                ev.append((float(t), 1, keys.state(other), state(other, float(t), p)))
     for t, p in zip(inputs.target_t, inputs.target_pos, strict=True):
-        ev.append((float(t), 2, "truth", p))
-    for t, br, s in zip(a.bear_t, a.bearing, a.sigma, strict=True):
-        ev.append((float(t), 3, "bearing", float(br), float(s)))
+        ev.append((float(t), 2, keys.state(inputs.target), state(inputs.target, float(t), p)))
+    bear = local_topic(agent, LOCAL_BEARING)
+    for t, br, sg in zip(a.bear_t, a.bearing, a.sigma, strict=True):
+        ev.append((float(t), 3, bear, Bearing(agent, float(t), float(br), float(sg), 0.0, 0.0)))
     ev.sort(key=lambda e: (e[0], e[1]))
     return ev
 
 
-def _feed(core: AgentCore, e: tuple) -> None:
-    kind = e[2]
-    if kind == "own":
-        core.on_own_state(e[0], e[3], e[4])
-    elif kind == "peer":
-        core.on_peer_state(e[0], e[3], e[4])
-    elif kind == "truth":
-        core.on_target_truth(e[0], e[3])
+def _feed(core: AgentCore, keys: Keys, e: tuple) -> None:
+    t, _order, topic, msg = e
+    local = f"local/{core.id}/"
+    if topic.startswith(local):
+        feed_local(core, topic[len(local):], msg, t)
     else:
-        core.on_bearing(e[0], e[3], e[4], False)
+        feed(core, keys, topic, msg, t)
 
 
 # --------------------------------------------------------------------------- output

@@ -2,39 +2,21 @@
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import pytest
 
-from agent.config import parse_config
 from agent.core import AgentCore
+from tests.fleetdoc import running
 
 TARGET = np.array([10.0, 60.0])
-BASE = {
-    "seed": 5,
-    "vehicle": {"id": "a1"},
-    "mavlink": {"endpoint": "udpin:127.0.0.1:1"},
-    "datum": {"lat": 41.7, "lon": -71.3},
-    "area": {"xmin": -100, "ymin": -20, "xmax": 100, "ymax": 120},
-    "sensor": {"sigma_deg": 2.0, "seed": 3},
-    "filters": {
-        "pf-spread": {"num_particles": 600},
-        "pf": {"num_particles": 600},
-        "bayes": {"gossip_rate_hz": 1.0, "tile_side": 2.0},
-    },
-}
 
 
-def _cfg(vid: str = "a1", **top):
-    d = copy.deepcopy(BASE)
-    d["vehicle"]["id"] = vid
-    d.update(top)
-    return parse_config(d)
+def _core(vid: str = "a1", seed: int = 5) -> AgentCore:
+    return AgentCore(*running(vid, seed))
 
 
 def _pair(seed_a: int = 5, seed_b: int = 6):
-    a, b = AgentCore(_cfg("a1", seed=seed_a)), AgentCore(_cfg("a2", seed=seed_b))
+    a, b = _core("a1", seed_a), _core("a2", seed_b)
     a.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
     b.on_own_state(0.0, np.array([40.0, 0.0]), 0.0)
     return a, b
@@ -99,7 +81,7 @@ def test_same_seed_same_outputs_bit_for_bit(converged):
 
 
 def test_not_ready_without_own_state_and_gossip_schedule():
-    core = AgentCore(_cfg())
+    core = _core()
     assert not core.step(0.0).ready
     core.on_own_state(0.0, np.array([0.0, 0.0]), 0.0)
     outs = [core.step(k * 0.1) for k in range(20)]
@@ -134,7 +116,7 @@ def test_starved_then_restored_and_dropout_command():
 
 
 def test_refusals_latency_and_rejections():
-    core = AgentCore(_cfg())
+    core = _core()
     core.on_own_state(0.0, np.array([0.0, 0.0]), 0.0)
     core.step(0.0)
     assert core.on_consensus(0.0, "a1", "pf", np.zeros((3, 2))).reason == "self"
@@ -155,7 +137,7 @@ def test_refusals_latency_and_rejections():
 
 
 def test_relative_bearings_are_made_global_with_heading():
-    core = AgentCore(_cfg())
+    core = _core()
     core.on_own_state(0.0, np.array([0.0, 0.0]), np.pi / 2)  # bow pointing east
     assert core.on_bearing(0.0, -np.pi / 2, 0.05, relative=True)  # 90 deg to port: north
     assert not core.on_bearing(0.0, np.nan, 0.05)

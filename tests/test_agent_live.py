@@ -24,6 +24,7 @@ import pytest
 
 from agent.config import load_config
 from agent.geo import LocalFrame
+from agent.mission_cache import load_cached, store
 from agent.replaylog import replay
 from protocol.codec import to_wire
 from protocol.inbox import Inbox
@@ -35,10 +36,12 @@ from protocol.messages import (
     Estimate,
     Health,
     LinkCommand,
+    Mission,
     ParticleSubset,
     VehicleCommand,
     VehicleState,
 )
+from tests.fleetdoc import mission_doc
 
 pytestmark = pytest.mark.integration
 
@@ -62,43 +65,33 @@ def _free_ports(n: int, kind: int) -> list[int]:
 
 
 def _config(vid: str, zport: dict[str, int], mport: int, run_dir: Path) -> str:
+    """The vehicle config in the field form: the vehicle only (the mission comes apart)."""
     role = "target" if vid == "t" else "agent"
     others = [f'"tcp/127.0.0.1:{p}"' for v, p in zport.items() if v != vid]
-    text = f"""
+    return f"""
 seed = {dict(a1=11, a2=12, t=13)[vid]}
 run_dir = "{run_dir}"
-gossip_rate_hz = 4.0
 [vehicle]
 id = "{vid}"
 role = "{role}"
 [mavlink]
 endpoint = "udpout:127.0.0.1:{mport}"
-[datum]
-lat = {DATUM[0]}
-lon = {DATUM[1]}
-[area]
-xmin = -100.0
-ymin = -20.0
-xmax = 100.0
-ymax = 120.0
 [zenoh]
 listen = ["tcp/127.0.0.1:{zport[vid]}"]
 connect = [{", ".join(others)}]
 multicast_scouting = false
 """
-    if role == "agent":
-        text += """
-[sensor]
-sigma_deg = 2.0
-[filters.pf-spread]
-num_particles = 600
-[filters.pf]
-num_particles = 600
-[filters.bayes]
-gossip_rate_hz = 1.0
-tile_side = 1.5
-"""
-    return text
+
+
+def _mission(version: int, pf: dict | None = None) -> Mission:
+    """The fleet's mission; ``pf`` overrides the "pf" filter's params."""
+    filters = [
+        {"name": "pf-spread", "kind": "pf-spread", "params": {"num_particles": 600}},
+        {"name": "pf", "kind": "pf", "params": pf or {"num_particles": 600}},
+        {"name": "bayes", "kind": "bayes", "gossip_hz": 1.0, "params": {"tile_side": 1.5}},
+    ]
+    doc = mission_doc(DATUM, START, filters, name="live", gossip_hz=4.0)
+    return Mission("live", version, doc)
 
 
 class Probe:
@@ -147,6 +140,19 @@ class Probe:
         self.put(key, msg)
         self.wait(lambda: cid in self.acks, timeout, f"ack of {cid}")
         return self.acks[cid]
+
+    def mission(self, vid: str, msg: Mission, timeout: float = 10.0) -> CommandAck:
+        """Send a mission to ``vid`` (re-sent every second, as the base station does)."""
+        self.acks.pop(msg.mission_id, None)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.put(self.keys.mission(vid), msg)
+            try:
+                self.wait(lambda: msg.mission_id in self.acks, 1.0, "mission ack")
+            except AssertionError:
+                continue
+            return self.acks[msg.mission_id]
+        raise AssertionError(f"no ack of the mission from {vid}")
 
     def next_health(self, vid: str, timeout: float = 4.0) -> Health:
         n = len(self.health.get(vid, []))
@@ -206,12 +212,16 @@ def fleet(tmp_path_factory) -> Iterator[tuple[Fleet, Probe]]:
             cfg = root / f"{vid}.toml"
             cfg.write_text(_config(vid, agents, mport[vid], f.run_dir))
             f.configs[vid] = cfg
+            if vid != "a2":  # t and a1 start from a cached mission, a2 gets it on the mesh
+                store(load_config(cfg).mission_cache_path, _mission(1))
             f.spawn(vid, ["-m", "pfleet_cli", "agent", "--config", str(cfg)])
         spec = {"listen": [f"tcp/127.0.0.1:{zport['probe']}"],
                 "connect": [f"tcp/127.0.0.1:{p}" for p in agents.values()],
                 "multicast_scouting": False}
         with Mesh(spec, Keys("pfleet")) as mesh:
             probe = Probe(mesh)
+            ack = probe.mission("a2", _mission(1), 20.0)
+            assert ack.ok and ack.detail == "mission live v1 applied at the next step", ack
             probe.wait(lambda: all((a, "pf") in probe.estimates for a in ("a1", "a2")), 20.0,
                        "first estimates of both agents")
             yield f, probe
@@ -239,6 +249,10 @@ def test_both_agents_converge_on_the_target_for_every_filter(fleet):
     assert h.counters.get("consensus.applied", 0) > 0
     assert set(h.filters) == set(FILTERS)
     assert h.mavlink_age is not None and h.mavlink_age < 2.0
+    # Health names the applied mission and every filter's effective parameters
+    assert h.mission == {"name": "live", "id": "live", "version": 1}
+    assert h.filters["pf"]["num_particles"] == 600 and h.filters["pf"]["r_max"] == 0.8
+    assert h.filters["bayes"]["gossip_hz"] == 1.0 and h.filters["pf"]["gossip_hz"] == 4.0
 
 
 def test_vehicle_command_is_relayed_to_the_autopilot_and_acked(fleet):
@@ -368,6 +382,23 @@ def test_fuzzed_payloads_are_rejected_and_the_agent_keeps_estimating(fleet):
     assert "rejected" in f.log_text("a1")  # logged (rate-limited)
 
 
+def test_a_mission_is_refused_naming_the_key_and_a_new_version_applied_live(fleet):
+    f, probe = fleet
+    bad = probe.mission("a1", _mission(2, {"num_particles": 600, "r_maxx": 0.5}))
+    assert not bad.ok and "agents.filters[1].params.r_maxx: unknown key" in bad.detail
+    assert probe.next_health("a1").mission["version"] == 1  # still running v1
+    ack = probe.mission("a1", _mission(3, {"num_particles": 400, "r_max": 0.6}))
+    assert ack.ok, ack.detail
+    probe.next_health("a1")
+    h = probe.next_health("a1")
+    assert h.mission["version"] == 3
+    assert (h.filters["pf"]["num_particles"], h.filters["pf"]["r_max"]) == (400, 0.6)
+    assert h.filters["pf-spread"]["num_particles"] == 600
+    cached, _ = load_cached(load_config(f.configs["a1"]).mission_cache_path)
+    assert cached is not None and cached.version == 3  # a restart goes on with v3
+    probe.wait(lambda: probe.estimates.get(("a1", "pf")) is not None, 5.0, "a1 estimating")
+
+
 def test_sigkill_mid_run_leaves_a_readable_log(fleet):
     f, _ = fleet
     p = f.procs["a2"]
@@ -403,7 +434,14 @@ def test_sigterm_exits_within_2s_and_the_log_replays_bit_for_bit(fleet):
         flt: [r.message for r in read_log(path, topics=[f"pfleet/a1/filter/{flt}/estimate"])]
         for flt in FILTERS
     }
-    outs = [o for o in replay(path, cfg) if o.ready]
+    every = list(replay(path, cfg))
+    outs = [o for o in every if o.ready]
+    # the cached v1 and the mid-run switch to v3 replay at the steps they happened live
+    live = [r.data for r in read_log(path, topics=["local/a1/mission_applied"])]
+    assert [(d["mission_id"], d["version"]) for d in live] == [("live", 1), ("live", 3)]
+    steps = [r.data["t_ns"] for r in read_log(path, topics=["local/a1/step"])]
+    assert [(o.mission, steps[k]) for k, o in enumerate(every) if o.mission] == [
+        (("live", d["version"]), d["t_ns"]) for d in live]
     for i, flt in enumerate(FILTERS):
         assert len(recorded[flt]) == len(outs) > 100
         same = all(np.array_equal(r.mean, o.filters[i].estimate.mean)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from agent.applied import applied
 from agent.config import load_config
 from agent.mission import load as load_mission
 
@@ -29,24 +30,47 @@ def _unit(name: str) -> configparser.ConfigParser:
     return cp
 
 
+def _shipped() -> list[Path]:
+    """Every TOML file the project ships: deploy configs, agent examples, missions."""
+    return sorted([*(DEPLOY / "config").glob("*.toml"), *(ROOT / "agent" / "examples")
+                   .glob("*.toml"), *(ROOT / "sim" / "missions").glob("*.toml")])
+
+
+@pytest.mark.parametrize("path", _shipped(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_shipped_file_loads_through_the_real_loaders(path: Path) -> None:
+    """A mission file loads as a mission (filters through the estimator factory); a
+    vehicle config as a vehicle config in the field form (no mission settings in it)."""
+    import tomllib
+
+    data = tomllib.loads(path.read_text())
+    if "vehicles" in data:
+        m = load_mission(path)
+        assert m.agents and m.agent.filters
+    else:
+        cfg = load_config(path)
+        assert cfg.deprecations == (), cfg.deprecations
+        assert set(data) <= {"seed", "run_dir", "mission_cache", "vehicle", "mavlink", "zenoh",
+                             "mesh", "sensor"}
+
+
 @pytest.mark.parametrize("name", ["a1", "a2", "t"])
-def test_vehicle_configs_validate_and_match_the_mission(name: str) -> None:
+def test_vehicle_configs_run_the_field_mission(name: str) -> None:
     cfg = load_config(DEPLOY / "config" / f"{name}.toml")
     mission = load_mission(DEPLOY / "config" / "mission.toml")
     assert cfg.vehicle.id == name
-    assert cfg.vehicle.role == mission.vehicle(name).role
-    assert (cfg.datum.lat, cfg.datum.lon) == pytest.approx(mission.datum)
-    ma = mission.area
-    assert (cfg.area.xmin, cfg.area.ymin, cfg.area.xmax, cfg.area.ymax) == (
-        ma.xmin, ma.ymin, ma.xmax, ma.ymax)
-    assert cfg.prefix == mission.prefix
+    ap = applied(cfg, mission)  # the vehicle accepts it (listed, same role, same prefix)
+    assert ap.frame.lat0 == mission.datum[0]
     # the field Zenoh config, next to the file (a symlink to peer-wifi.json5 in the repo)
     assert cfg.zenoh.config_file == DEPLOY / "config" / "zenoh.json5"
     assert cfg.zenoh.config_file.resolve() == (DEPLOY / "zenoh" / "peer-wifi.json5").resolve()
     assert cfg.mavlink.endpoint.startswith("/dev/tty")
+    assert cfg.mission_cache_path.parent == Path("/var/lib/pfleet/runs")  # the unit's state dir
     if cfg.is_agent:
-        assert {f.name for f in cfg.filters} == {f.name for f in mission.agent.filters}
-        assert cfg.sensor.sigma_deg == mission.agent.sigma_deg
+        assert [f.name for f in ap.filters] == [f.name for f in mission.agent.filters]
+        # what the boats ran before the mission became the one source: r_max 0.8 m
+        # default, Bayes tiles at 1 Hz
+        assert ap.filter("pf").params.get("r_max") is None
+        assert ap.filter("bayes").gossip_rate_hz == 1.0
 
 
 def test_agent_configs_differ_only_in_identity() -> None:
@@ -54,7 +78,7 @@ def test_agent_configs_differ_only_in_identity() -> None:
     a2 = load_config(DEPLOY / "config" / "a2.toml")
     assert a1.vehicle.id != a2.vehicle.id and a1.seed != a2.seed
     assert a1.sensor.seed != a2.sensor.seed
-    assert a1.filters == a2.filters and a1.area == a2.area
+    assert a1.zenoh == a2.zenoh and a1.mavlink == a2.mavlink and a1.prefix == a2.prefix
 
 
 def test_commented_mavlink_alternatives_are_valid_endpoints() -> None:

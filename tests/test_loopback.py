@@ -20,14 +20,17 @@ import numpy as np
 import pytest
 
 import sim.missions
-from agent.config import parse_config
+from agent.applied import applied
+from agent.config import load_config
 from agent.layout import with_agents
 from agent.mission import MissionError
 from agent.mission import load as load_mission
+from agent.replaylog import replay as replay_log
 from basestation import tomlw
 from protocol import Estimate, LinkCommand, VehicleState
 from protocol.log import read_log, scan_log
 from sim.loopback import agent_config, parse_schedule, plan
+from sim.replay import recorded_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 RMSE_BOUND_M = 6.0
@@ -57,20 +60,28 @@ def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
     assert names.count("base") == 1 and sum(n.startswith("sim-") for n in names) == 5
     assert len(set(fleet.endpoints.values())) == 6  # one port per process
     assert all(e.startswith("tcp/127.0.0.1:") for e in fleet.endpoints.values())
+    # the mission copy is the fleet actually run (K = 4, default layout, particles)
+    again = load_mission(tmp_path / "mission.toml")
+    assert again == fleet.mission and again.vehicles == m.vehicles
+    assert [f.params.get("num_particles") for f in again.agent.filters] == [700, 700, None]
     for v in m.vehicles:
-        cfg = parse_config(tomllib.loads((tmp_path / "config" / f"{v.id}.toml").read_text()),
-                           tmp_path)
+        path = tmp_path / "config" / f"{v.id}.toml"
+        data = tomllib.loads(path.read_text())
+        # exactly the field form: the vehicle only, no mission settings
+        assert set(data) <= {"seed", "run_dir", "mission_cache", "vehicle", "mavlink", "zenoh",
+                             "mesh", "sensor"}
+        cfg = load_config(path)
+        assert cfg.deprecations == ()
         assert cfg.vehicle.id == v.id and cfg.vehicle.role == v.role
         assert not cfg.zenoh.multicast_scouting and len(cfg.zenoh.connect) == 5
+        assert cfg.mission_cache_path == tmp_path / "cache" / f"{v.id}.mission"
+        ap = applied(cfg, again)  # and it can run the mission the base station sends
         if v.role == "agent":
-            assert [f.name for f in cfg.filters] == ["pf", "pf-spread", "bayes"]
-            assert cfg.filter("pf").params["M"] == 700
-            assert cfg.sensor.sigma_deg == m.agent.sigma_deg
-    # the mission copy is the fleet actually run (K = 4, default layout included)
-    again = load_mission(tmp_path / "mission.toml")
-    assert again == m
-    d = agent_config(m, "t", tmp_path, 1, "tcp/127.0.0.1:1", [], 0, None)
-    assert "filters" not in d and d["vehicle"]["role"] == "target"
+            assert [f.name for f in ap.filters] == ["pf", "pf-spread", "bayes"]
+            assert ap.filter("pf").params["M"] == 700
+            assert ap.sigma_deg == m.agent.sigma_deg
+    d = agent_config(m, "t", tmp_path, 1, "tcp/127.0.0.1:1", [], 0)
+    assert "sensor" not in d and d["vehicle"]["role"] == "target"
 
 
 def test_sixteen_agent_fleet_plan(tmp_path: Path) -> None:
@@ -193,6 +204,21 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
         assert rmse == pytest.approx(row["rmse"], abs=0.35)
         assert row["rmse"] < RMSE_BOUND_M, row
         assert row["rejected"] == 0
+
+    # Every agent ran the mission the base station sent (recorded in its log), and the
+    # joint replay uses that recorded mission; Health named it.
+    sent = load_mission(run / "mission.toml")
+    assert recorded_mission(run) == sent
+    health = [r.message for r in read_log(run / "base.mcap", topics=["pfleet/a1/health"])]
+    assert health and health[-1].mission["name"] == "mission1"
+    assert health[-1].filters["pf"]["num_particles"] == 2000
+    # One agent's live loopback log replays through its core bit for bit (agent/replaylog)
+    cfg = load_config(run / "config" / "a1.toml")
+    outs = [o for o in replay_log(run / "a1.mcap", cfg) if o.ready]
+    live = [r.message for r in read_log(run / "a1.mcap", topics=["pfleet/a1/filter/pf/estimate"])]
+    pf = [o.filters[[f.name for f in o.filters].index("pf")].estimate.mean for o in outs]
+    assert len(live) == len(pf) > 300
+    assert all(np.array_equal(e.mean, m) for e, m in zip(live, pf, strict=True))
 
     # Replaying the recorded loopback run twice with the same seed (and an injected
     # dropout) gives identical estimates: replay is deterministic on live recordings.

@@ -194,6 +194,28 @@ def test_filter_params_validated_through_the_estimator_factory() -> None:
         "agents.filters[0].subset_size: expected <= num_particles (500), got 600")
 
 
+_F0 = "agents.filters[0]"
+
+
+@pytest.mark.parametrize(("old", "new", "message"), [
+    ("num_particles = 500", "num_particles = -3", f"{_F0}.params.num_particles: must be > 0"),
+    ("num_particles = 500", "num_particles = 2.5", f"{_F0}.params.num_particles: expected an "
+                                                   "integer"),
+    ('kind = "pf"\n', 'kind = "kalman"\n', f"{_F0}.kind: expected one of"),
+    ("r_max = 0.3", 'resampling = "cubic"', f"{_F0}.params.resampling: 'cubic' not one of"),
+    ("r_max = 0.3", 'fusion = "product"', f"{_F0}.params.fusion: unknown key"),
+    ("r_max = 0.3", "sigma_deg = 0", f"{_F0}.params.sigma_deg: must be > 0"),
+    ('name = "pf"', 'name = "p f"', f"{_F0}.name: filter name must match"),
+    ("gossip_hz = 1.0", "gossip_hz = 0", "agents.filters[1].gossip_hz: expected number in"),
+    ("subset_size = 50", "subset_size = 0", "agents.subset_size: expected integer in [1"),
+    ("subset_size = 50", "step_hz = 1000.0", "agents.step_hz: expected number in"),
+    ("subset_size = 50", "step_rate_hz = 5.0", "agents.step_rate_hz: unknown key"),
+])
+def test_filter_and_rate_errors_name_the_key(old: str, new: str, message: str) -> None:
+    assert old in FILTERS
+    assert _err(FILTERS.replace(old, new, 1)).startswith(message)
+
+
 def test_document_round_trip_keeps_per_filter_overrides() -> None:
     m = parse(FILTERS)
     assert from_dict(to_document(m)) == m

@@ -51,7 +51,7 @@ def _result_name(value: int) -> str:
 class VehicleLink:
     """MAVLink connection to one autopilot. Thread-safe; see :mod:`agent.vehicle_link`."""
 
-    def __init__(self, endpoint: str, frame: LocalFrame, sysid: int | None = None, *,
+    def __init__(self, endpoint: str, frame: LocalFrame | None, sysid: int | None = None, *,
                  compid: int = 1, source_system: int | None = None,
                  source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
                  baud: int = 57600, signing_key_file: str | None = None,
@@ -480,7 +480,8 @@ class VehicleLink:
         if not (-90 < lat < 90 and -180 <= lon <= 180) or (msg.lat == 0 and msg.lon == 0):
             self.counters.inc("bad_position")
             return
-        e, n = self.frame.to_local(lat, lon)
+        # no frame (no mission yet): east/north 0, lat/lon true
+        e, n = self.frame.to_local(lat, lon) if self.frame is not None else (0.0, 0.0)
         with self._lock:
             f = self._fields
             if msg.hdg != 65535 and "yaw" not in f:

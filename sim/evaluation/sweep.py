@@ -106,13 +106,13 @@ def _filter_spec(inputs: RunInputs, name: str, cfg: SweepConfig):
 
 
 def _resolved(inputs: RunInputs, spec, cfg: SweepConfig) -> dict:
-    from sim.replay import agent_config
-
-    a = sorted(inputs.agents)[0]
-    fc = agent_config(inputs.mission, a, [spec], cfg.seed, cfg.particles).filters[0]
     from agent.estimators import resolve_params
+    from agent.mission import estimator_params
+    from sim.replay import replay_mission
 
-    return resolve_params(fc.kind, dict(fc.params))
+    m = replay_mission(inputs.mission, [spec], cfg.particles)
+    f = m.agent.filters[0]
+    return resolve_params(f.kind, estimator_params(m.agent, f))
 
 
 def run_task(run_dir: str, filter_name: str, cfg: SweepConfig) -> TaskResult:

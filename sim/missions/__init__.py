@@ -1,11 +1,13 @@
 """The paper's four missions as mission files (``missionN.toml``); ``load(n)`` parses one.
 
-:func:`agent_config` is what a mission says about one vehicle's ``pfleet agent`` config
-(shared by ``pfleet loopback``, which writes it, and ``pfleet replay``, which runs it).
+:func:`vehicle_config` is one vehicle's ``pfleet agent`` config in the field form (the
+vehicle only: ``pfleet loopback`` writes it, ``pfleet replay`` runs a core with it);
+:func:`with_particles` / :func:`with_filters` derive the mission a run uses.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,36 +31,33 @@ def load(n: int) -> Mission:
     return _load_file(path(n))
 
 
-def agent_config(m: Mission, vid: str, seed: int, particles: int | None = None,
-                 filters: Sequence[FilterSpec] | None = None) -> dict[str, Any]:
-    """The mission's part of vehicle ``vid``'s agent config (``agent/config.py`` schema):
-    seed, rates, identity, datum, area, prefix and, for an agent, the DoA noise and rate
-    (``sensor``, kind left to the caller) and ``filters`` (default the mission's;
-    ``particles`` overrides every particle filter's count). The caller adds how the
-    process runs: ``mavlink``, ``zenoh``, ``run_dir``, ``sensor.kind``."""
+def with_particles(m: Mission, particles: int | None) -> Mission:
+    """``m`` with every particle filter at ``particles`` (None: unchanged)."""
+    if particles is None:
+        return m
+    fs = tuple(f if f.kind == "bayes" else
+               dataclasses.replace(f, params={**f.params, "num_particles": int(particles)})
+               for f in m.agent.filters)
+    return dataclasses.replace(m, agent=dataclasses.replace(m.agent, filters=fs))
+
+
+def with_filters(m: Mission, filters: Sequence[FilterSpec] | None) -> Mission:
+    """``m`` running only ``filters`` (None: unchanged)."""
+    if filters is None:
+        return m
+    return dataclasses.replace(m, agent=dataclasses.replace(m.agent, filters=tuple(filters)))
+
+
+def vehicle_config(m: Mission, vid: str, seed: int, sensor: str = "simulated",
+                   sensor_seed: int | None = None) -> dict[str, Any]:
+    """Vehicle ``vid``'s config in the field form (``agent/config.py``): identity, seed,
+    mesh prefix and, for an agent, the sensor kind. Everything else comes from the
+    mission. The caller adds how the process runs: ``mavlink``, ``zenoh``, ``run_dir``."""
     v = m.vehicle(vid)
-    a = m.agent
-    cfg: dict[str, Any] = {
-        "seed": seed,
-        "step_rate_hz": a.step_hz,
-        "gossip_rate_hz": a.gossip_hz,
-        "subset_size": a.subset_size,
-        "state_rate_hz": a.state_hz,
-        "health_rate_hz": a.health_hz,
-        "starved_after_s": a.starved_after_s,
-        "vehicle": {"id": vid, "role": v.role},
-        "datum": {"lat": m.datum[0], "lon": m.datum[1]},
-        "area": {"xmin": m.area.xmin, "ymin": m.area.ymin, "xmax": m.area.xmax,
-                 "ymax": m.area.ymax},
-        "fleet": {"prefix": m.prefix},
-    }
+    cfg: dict[str, Any] = {"seed": seed, "vehicle": {"id": vid, "role": v.role},
+                           "mesh": {"prefix": m.prefix}}
     if v.role == "agent":
-        cfg["sensor"] = {"sigma_deg": a.sigma_deg, "rate_hz": a.bearing_hz}
-        ftab: dict[str, Any] = {}
-        for f in a.filters if filters is None else filters:
-            params = dict(f.params)
-            if particles is not None and f.kind != "bayes":
-                params["num_particles"] = int(particles)
-            ftab[f.name] = {"kind": f.kind, **params}
-        cfg["filters"] = ftab
+        cfg["sensor"] = {"kind": sensor}
+        if sensor_seed is not None:
+            cfg["sensor"]["seed"] = sensor_seed
     return cfg

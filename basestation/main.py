@@ -136,7 +136,7 @@ class BaseStation:
         if kind == "ack":
             self.tracker.on_ack(msg, now)
         elif kind == "state":
-            self.tracker.on_state(msg.vehicle, msg.east, msg.north)
+            self.tracker.on_state_latlon(msg.vehicle, msg.lat, msg.lon)
         elif kind == "cmd/link" and isinstance(msg, LinkCommand):
             self._external_link(msg, now)
 
@@ -189,7 +189,7 @@ class BaseStation:
             self.monitor, now, m.name, self.tracker.mission_time(now),
             tuple((v.id, v.role) for v in m.vehicles),
             {v.id: self.tracker.status(v.id) for v in m.vehicles}, tuple(windows),
-            tuple(self.events)))
+            tuple(self.events), self.tracker.version))
 
     def draw(self, now: float) -> None:
         text = self.frame(now)

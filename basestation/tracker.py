@@ -26,6 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from agent.geo import LocalFrame
 from agent.mission import Mission, to_document
 from basestation.plan import (
     Command,
@@ -141,23 +142,29 @@ class Outbox:
         return any(not e.ok and not e.expired for e in self.entries.values())
 
 
-def vehicle_command(cmd: Command, command_id: str, vehicle: str) -> VehicleCommand:
+def vehicle_command(cmd: Command, command_id: str, vehicle: str,
+                    frame: LocalFrame) -> VehicleCommand:
     """A plan command as the wire's :class:`protocol.VehicleCommand`.
 
-    Waypoint lists carry ``speed`` (the first leg's) plus ``speeds`` and ``accept_radius``
-    as extra params (one per point), for vehicle links that honour per-leg speeds.
+    Positions travel as latitude/longitude (the plan's local metres converted with the
+    mission's datum, ``frame``): one frame on the wire, so a vehicle whose own datum
+    differs still goes to the right place. Waypoint lists carry ``speed`` (the first
+    leg's) plus ``speeds`` and ``accept_radius`` as extra params (one per point), for
+    vehicle links that honour per-leg speeds.
     """
     if isinstance(cmd, FollowWaypoints):
         w = cmd.waypoints
+        lat, lon = frame.to_latlon([p.east for p in w], [p.north for p in w])
         params: dict[str, Any] = {
-            "points": [[p.east, p.north] for p in w],
-            "frame": "local",
+            "points": [[float(a), float(b)] for a, b in zip(lat, lon, strict=True)],
+            "frame": "global",
             "speed": w[0].speed,
             "speeds": [p.speed for p in w],
             "accept_radius": w[-1].accept_radius,
         }
         return VehicleCommand(command_id, vehicle, "waypoints", params)
-    params = {"east": cmd.east, "north": cmd.north, "radius": cmd.radius}
+    la, lo = frame.to_latlon(cmd.east, cmd.north)
+    params = {"lat": float(la), "lon": float(lo), "radius": cmd.radius}
     if cmd.duration is not None:
         params["duration"] = cmd.duration
     return VehicleCommand(command_id, vehicle, "station_keep", params)
@@ -205,6 +212,7 @@ class CommandTracker:
     ) -> None:
         self.mission = mission
         self.keys = Keys(mission.prefix)
+        self.frame = mission.frame
         self.t0 = t0
         self.tag = run_tag
         self.outbox = Outbox(resend_s, retry_s)
@@ -256,7 +264,7 @@ class CommandTracker:
         cmd = p.commands[index]
         p.index, p.started = index, None
         p.command_id = self._cid("cmd", vid)
-        vc = vehicle_command(cmd, p.command_id, vid)
+        vc = vehicle_command(cmd, p.command_id, vid, self.frame)
         self.outbox.put(
             Entry(
                 vid,
@@ -287,9 +295,15 @@ class CommandTracker:
             self.refusals.pop(ack.sender, None)
 
     def on_state(self, vehicle: str, east: float, north: float) -> None:
-        """A vehicle's position (from its VehicleState)."""
+        """A vehicle's position in the mission frame (its VehicleState's lat/lon converted
+        with the mission datum: :meth:`on_state_latlon`)."""
         if vehicle in self.progress:
             self.progress[vehicle].position = (east, north)
+
+    def on_state_latlon(self, vehicle: str, lat: float, lon: float) -> None:
+        """A vehicle's WGS-84 position (its own east/north may be in another frame)."""
+        e, n = self.frame.to_local(lat, lon)
+        self.on_state(vehicle, float(e), float(n))
 
     def on_alive(self, vehicle: str, alive: bool, now: float) -> None:
         """A liveliness token appeared (``alive``) or vanished."""

@@ -3,7 +3,9 @@
 ``render(ViewInput)`` returns the whole screen as a string (no colours, no cursor
 codes; the shell clears the terminal or, with ``--view plain``, just prints it). A
 vehicle unheard for :data:`basestation.monitor.SILENT_AFTER_S` seconds is marked
-``!! SILENT`` in its row and counted in the header.
+``!! SILENT`` in its row and counted in the header; a vehicle whose Health names another
+mission version than the one the base station sends (or none) is flagged ``!!`` in the
+process table's ``mission`` column and named in the header (``!! OTHER MISSION``).
 
 Two kinds of link loss are shown apart: ``LINK LOSS`` lists the emulated windows the
 base station commanded (the receivers' link emulators drop consensus on purpose);
@@ -20,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from basestation.monitor import Monitor, counter_totals
+from protocol import Health
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,7 @@ class ViewInput:
     command_status: dict[str, str] = field(default_factory=dict)  # id -> tracker status
     windows: tuple[tuple[float, float, dict[str, Any], str], ...] = ()  # active link loss
     events: tuple[str, ...] = ()  # recent log lines (newest last)
+    mission_version: int | None = None  # the version the base station sends (None: unknown)
 
 
 def _num(x: float | None, fmt: str = "{:7.1f}", none: str = "-") -> str:
@@ -76,14 +80,31 @@ def real_outages(m: Monitor) -> list[str]:
     return out
 
 
+def mission_text(h: Health, version: int | None) -> tuple[str, bool]:
+    """A process's applied mission as the view shows it, and whether it is another
+    version than the base station's (``!!``): ``v12``, ``!! v11``, ``!! none``."""
+    if h.role not in ("agent", "target"):
+        return "-", False
+    got = h.mission.get("version") if h.mission else None
+    if got is None:
+        return ("!! none", True) if version is not None else ("none", False)
+    if version is not None and got != version:
+        return f"!! v{got}", True
+    return f"v{got}", False
+
+
 def render(v: ViewInput) -> str:
     """The frame for ``v``."""
     m, now = v.monitor, v.now
     silent = [vid for vid, _ in v.vehicles if m.silent(vid, now)]
+    other = sorted(p for p, (_, h) in m.health.items() if mission_text(h, v.mission_version)[1])
     lines = [
-        f"pfleet base  mission {v.mission}  t = {v.mission_time:7.1f} s   "
+        f"pfleet base  mission {v.mission}"
+        + (f" v{v.mission_version}" if v.mission_version is not None else "")
+        + f"  t = {v.mission_time:7.1f} s   "
         f"heard {sum(m.rx.values())} msgs, rejected {m.rejected}"
-        + (f"   !! {len(silent)} SILENT: {', '.join(silent)}" if silent else ""),
+        + (f"   !! {len(silent)} SILENT: {', '.join(silent)}" if silent else "")
+        + (f"   !! OTHER MISSION: {', '.join(other)}" if other else ""),
     ]
     if v.windows:
         lines.append("LINK LOSS: " + "; ".join(_window_text(w, now) for w in v.windows))
@@ -135,10 +156,11 @@ def render(v: ViewInput) -> str:
     rows = []
     for proc, (rt, h) in sorted(m.health.items()):
         tot = counter_totals(h.counters)
-        rows.append([proc, h.role, str(tot["rx"]), str(tot["drop"]), str(tot["reject"]),
-                     str(h.step_overruns), _num(h.mavlink_age, "{:.1f}s"), _age(now - rt)])
-    lines += _table(["process", "role", "rx", "dropped", "rejected", "overruns", "mavlink",
-                     "health age"], rows)
+        rows.append([proc, h.role, mission_text(h, v.mission_version)[0], str(tot["rx"]),
+                     str(tot["drop"]), str(tot["reject"]), str(h.step_overruns),
+                     _num(h.mavlink_age, "{:.1f}s"), _age(now - rt)])
+    lines += _table(["process", "role", "mission", "rx", "dropped", "rejected", "overruns",
+                     "mavlink", "health age"], rows)
     if m.last_reject:
         lines.append(f"last rejected: {m.last_reject}")
     if v.events:

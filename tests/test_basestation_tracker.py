@@ -97,7 +97,14 @@ def test_plan_advances_when_complete() -> None:
     tr.on_state("t", -4.0, 45.5)
     later = [x for _, x in _by_type(tr.tick(240.0), VehicleCommand) if x.target == "t"]
     assert len(later) == 1 and later[0].kind == "station_keep"
-    assert later[0].params["east"] == -5.0
+    # one frame on the wire: latitude/longitude from the mission's datum
+    lat, lon = m.frame.to_latlon(-5.0, 45.0)
+    assert later[0].params == {"lat": lat, "lon": lon, "radius": 3.0}
+    wp = [x for _, x in _by_type(out, VehicleCommand) if x.target == "t"][0]
+    assert wp.params["frame"] == "global"
+    assert m.frame.to_local(*wp.params["points"][0]) == pytest.approx(m.target.start, abs=1e-6)
+    tr.on_state_latlon("t", *m.frame.to_latlon(3.0, 4.0))
+    assert tr.progress["t"].position == pytest.approx((3.0, 4.0), abs=1e-6)
 
 
 def test_schedule_sends_link_commands_with_remaining_duration() -> None:

@@ -71,7 +71,7 @@ def test_render_shows_rows_errors_and_silent_mark() -> None:
     bayes = next(x for x in lines if x.startswith("a1 ") and " bayes " in x)
     assert "DROPOUT" in bayes
     health = next(x for x in lines if x.startswith("a1 ") and " agent " in x and "0.2s" in x)
-    assert health.split()[2:5] == ["50", "7", "2"]
+    assert health.split()[3:6] == ["50", "7", "2"]
     assert "last rejected: pfleet/a9/state: bad version" in text
 
 
@@ -90,3 +90,20 @@ def test_real_outages_are_shown_apart_from_the_commanded_link_loss() -> None:
     assert "links: nominal" in text  # nothing commanded ...
     assert "REAL OUTAGES (sender>receiver, as the receiver hears it): a1>a2 12s gone" in text
     assert "t>a2" not in text  # ... and t is heard
+
+
+def test_render_flags_a_vehicle_running_another_mission_version() -> None:
+    m = _fleet()
+    mission = {"name": "mission1", "id": "mission1", "version": 7}
+    m.on_message("k", Health("a1", "agent", 11.0, mission=mission), 11.0)
+    m.on_message("k", Health("a2", "agent", 11.0, mission={**mission, "version": 6}), 11.0)
+    m.on_message("k", Health("t", "target", 11.0), 11.0)  # nothing applied yet
+    m.on_message("k", Health("base", "base", 11.0), 11.0)
+    lines = render(ViewInput(m, 11.5, "mission1", 1.0, (("a1", "agent"),),
+                             mission_version=7)).splitlines()
+    assert "mission1 v7" in lines[0] and "!! OTHER MISSION: a2, t" in lines[0]
+    rows = {x.split()[0]: x.split()[2] if x.split()[2] != "!!" else " ".join(x.split()[2:4])
+            for x in lines if x.split() and x.split()[0] in ("a1", "a2", "t", "base")
+            and ("agent" in x or "target" in x or " base " in x) and "s" in x.split()[-1]}
+    assert rows["a1"] == "v7" and rows["a2"] == "!! v6" and rows["t"] == "!! none"
+    assert rows["base"] == "-"

@@ -15,7 +15,9 @@ callbacks only enqueue (protocol.mesh / protocol.inbox); one main loop at ~20 Hz
    peers' ``pfleet preflight`` measures its clock offset against) and redraw the view.
 
 SIGINT/SIGTERM stop the loop; the session and the log are closed within 2 s. The
-mission clock (dropout schedule ``start``) starts when this process starts.
+mission clock (plans, dropout schedule ``start``) starts when every listed vehicle has
+acknowledged the mission, or ``--start-timeout`` seconds (30) after this process
+started; the view names what it waits for, or that it started on the timeout.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from agent.layout import with_agents
 from agent.mission import MissionError, load
 from basestation.cli_common import add_zenoh_args, stop_event, zenoh_spec
 from basestation.monitor import Monitor
-from basestation.tracker import CommandTracker
+from basestation.tracker import START_TIMEOUT_S, CommandTracker
 from basestation.view import ViewInput, render
 from protocol import Health, Keys, LinkCommand, Message
 from protocol.peers import PeerWatch
@@ -65,6 +67,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="stop after S seconds (default: run until Ctrl-C / SIGTERM)")
     p.add_argument("--no-schedule", action="store_true",
                    help="ignore the mission's dropout schedule")
+    p.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S, metavar="S",
+                   help="start the mission clock after S seconds even if some vehicle has "
+                        "not acknowledged the mission (default %(default)g)")
     p.add_argument("--check", action="store_true",
                    help="validate the mission (filters through the estimator factory) and "
                         "exit: 0 valid, 2 invalid (the message names the bad key)")
@@ -90,10 +95,12 @@ class BaseStation:
     """The loop state of one base-station run (the shell; logic lives in the pure parts)."""
 
     def __init__(self, mission: Any, mesh: Any, log: Any, keys: Keys, inbox: Any,
-                 t0: float, view: str, view_every: float) -> None:
+                 t0: float, view: str, view_every: float,
+                 start_timeout_s: float = START_TIMEOUT_S) -> None:
         self.mission = mission
         self.mesh, self.log, self.keys, self.inbox = mesh, log, keys, inbox
-        self.tracker = CommandTracker(mission, t0, run_tag=f"b{int(t0) % 100000}")
+        self.tracker = CommandTracker(mission, t0, run_tag=f"b{int(t0) % 100000}",
+                                      start_timeout_s=start_timeout_s)
         self.monitor = Monitor(target=mission.target.id)
         self.pubs = _Publishers(mesh)
         self.view, self.view_every = view, view_every
@@ -101,6 +108,7 @@ class BaseStation:
         self.next_health = t0
         self.health_pub: Any = None
         self.external: dict[str, tuple[float, float, dict[str, Any], str]] = {}
+        self.clock_logged = False
         self.events: list[str] = []
         self.peers = PeerWatch("base", keys, lambda name, data, t_ns: self.log.write(
             f"local/{name}", data, log_time_ns=t_ns))  # real outages: protocol/peers.py
@@ -160,6 +168,10 @@ class BaseStation:
             with contextlib.suppress(Exception):  # a failed put is retried by the tracker
                 data = self.pubs.put(key, msg)
                 self.log.write(key, data)
+        if self.tracker.started is not None and not self.clock_logged:
+            self.clock_logged = True
+            self.log.write("local/base", {"event": "clock", "time": self.tracker.started,
+                                          "reason": self.tracker.start_reason})
         self.events.extend(f"{time.strftime('%H:%M:%S')} {e}" for e in self.tracker.outbox.log)
         self.tracker.outbox.log.clear()
         del self.events[:-20]
@@ -189,7 +201,7 @@ class BaseStation:
             self.monitor, now, m.name, self.tracker.mission_time(now),
             tuple((v.id, v.role) for v in m.vehicles),
             {v.id: self.tracker.status(v.id) for v in m.vehicles}, tuple(windows),
-            tuple(self.events), self.tracker.version))
+            tuple(self.events), self.tracker.version, self.tracker.clock_note(now)))
 
     def draw(self, now: float) -> None:
         text = self.frame(now)
@@ -246,7 +258,8 @@ def run(args: argparse.Namespace) -> int:
         mesh.subscribe(keys.everything(), inbox)
         mesh.watch_liveliness(keys.liveliness(), inbox)
         mesh.watch_transports(inbox)
-        base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every)
+        base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every,
+                           args.start_timeout)
         log.write("local/base", {"event": "start", "t0": t0, "mission": mission.name,
                                  "dropouts": [list(map(str, (d.start, d.duration)))
                                               for d in mission.dropouts]})

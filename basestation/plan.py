@@ -21,7 +21,7 @@ says so from the vehicle's position and the time since the command was acknowled
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from agent.mission import PlanStep, Point, Vehicle
 
@@ -223,3 +223,32 @@ def position_at(cmds: list[Command], vehicle_start: Point, t: float) -> Point:
             t -= leg
             here = target
     return here
+
+
+def resume(cmds: list[Command], vehicle_start: Point, t: float) -> tuple[int, Command, Point]:
+    """What a vehicle should run ``t`` s into its plan (a restarted vehicle resumes there).
+
+    ``(index, command, start)``: the command nominally running at ``t`` (constant speed
+    legs, as :func:`position_at`), cut to what is left of it (a waypoint list from the
+    leg being flown, a station keep with its remaining duration), and the nominal
+    position it starts from.
+    """
+    here = vehicle_start
+    for i, c in enumerate(cmds):
+        if isinstance(c, StationKeep):
+            if c.duration is None or t < c.duration:
+                left = None if c.duration is None else c.duration - max(t, 0.0)
+                return i, replace(c, duration=left), (c.east, c.north)
+            t -= c.duration
+            here = (c.east, c.north)
+            continue
+        for j, w in enumerate(c.waypoints):
+            target = (w.east, w.north)
+            leg = math.dist(here, target) / w.speed
+            if t < leg:
+                f = max(t, 0.0) / leg if leg > 0 else 0.0
+                at = (here[0] + f * (target[0] - here[0]), here[1] + f * (target[1] - here[1]))
+                return i, FollowWaypoints(c.waypoints[j:]), at
+            t -= leg
+            here = target
+    return len(cmds) - 1, cmds[-1], here

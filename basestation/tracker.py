@@ -5,18 +5,24 @@ it returns what is due to be (re)published at time ``now`` and retires entries a
 :class:`protocol.CommandAck` messages arrive. :class:`CommandTracker` is the base
 station's command logic on top of it:
 
-* every vehicle gets the mission (a :class:`protocol.Mission` with the fleet's document)
-  and, independently of it, its plan's commands in order (:mod:`basestation.plan`), the
-  next one once the current one is acknowledged and complete;
+* every vehicle gets the mission (a :class:`protocol.Mission` with the fleet's document);
+* the **mission clock** starts when every listed vehicle has acknowledged the mission,
+  or ``start_timeout_s`` (default :data:`START_TIMEOUT_S`) after ``t0``, whichever comes
+  first (:meth:`CommandTracker.clock_note` says which); from then on every vehicle gets
+  its plan's commands in order (:mod:`basestation.plan`), the next one once the current
+  one is acknowledged and complete, and the dropout schedule runs on that clock;
 * an unacknowledged entry is re-sent every ``resend_s`` (a refused one, ``ok = false``,
   every ``retry_s``: the autopilot may not be ready yet);
 * a vehicle whose liveliness token (re)appears (a process started late or restarted)
-  has its current mission and command re-sent at once, acknowledged or not;
+  has its current mission and command re-sent at once, acknowledged or not; a
+  restarted one resumes its plan where the mission clock is (:func:`basestation.plan.
+  resume`: the command nominally running now, cut to what is left of it), not from the
+  start of the command it was on;
 * link commands (dropout on schedule or on demand) go to every agent they concern, and
   a re-send carries the *remaining* duration, so a late receiver does not extend the
   window; they expire at the end of their window.
 
-Times are seconds on the caller's clock; the mission clock starts at ``t0``.
+Times are seconds on the caller's clock.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from basestation.plan import (
     expected_duration,
     is_complete,
     plan_commands,
+    resume,
 )
 from protocol import CommandAck, Keys, LinkCommand, Message, VehicleCommand
 from protocol import Mission as MissionMsg
@@ -43,6 +50,8 @@ from protocol.linkspec import LinkSpec
 
 RESEND_S = 1.0
 RETRY_S = 2.0
+#: the mission clock starts at the latest this long after the base station (s)
+START_TIMEOUT_S = 30.0
 
 
 @dataclass
@@ -195,6 +204,8 @@ class VehicleProgress:
     started: float | None = None  # when the current command was acked
     position: tuple[float, float] | None = None
     done: bool = False  # all commands sent; the last one holds forever
+    current: Command | None = None  # what runs instead of commands[index] (a resumed rest)
+    current_from: tuple[float, float] | None = None  # where ``current`` nominally starts
 
 
 class CommandTracker:
@@ -209,8 +220,12 @@ class CommandTracker:
         resend_s: float = RESEND_S,
         retry_s: float = RETRY_S,
         version: int | None = None,
+        start_timeout_s: float = START_TIMEOUT_S,
     ) -> None:
         self.mission = mission
+        self.start_timeout_s = float(start_timeout_s)
+        self.started: float | None = None  # when the mission clock started
+        self.start_reason = ""
         self.keys = Keys(mission.prefix)
         self.frame = mission.frame
         self.t0 = t0
@@ -227,12 +242,37 @@ class CommandTracker:
         self._windows: list[tuple[float, float, dict[str, Any], str]] = []
         for v in mission.vehicles:
             self._send_mission(v.id)
-            self._start_command(v.id, 0)
 
     # ---------------------------------------------------------------- helpers
     def mission_time(self, now: float) -> float:
-        """Seconds since the mission started."""
-        return now - self.t0
+        """Seconds on the mission clock (0 until it starts)."""
+        return 0.0 if self.started is None else now - self.started
+
+    def _maybe_start(self, now: float) -> None:
+        """Start the mission clock once every vehicle acked the mission, or on timeout."""
+        if self.started is not None:
+            return
+        waiting = [v.id for v in self.mission.vehicles if not self.mission_acked(v.id)]
+        if not waiting:
+            reason = "every vehicle acknowledged the mission"
+        elif now - self.t0 >= self.start_timeout_s:
+            reason = (f"timeout after {self.start_timeout_s:g} s, no mission ack from "
+                      f"{', '.join(waiting)}")
+            now = self.t0 + self.start_timeout_s  # the clock starts at the timeout
+        else:
+            return
+        self.started, self.start_reason = now, reason
+        self.outbox.log.append(f"mission clock started: {reason}")
+        for v in self.mission.vehicles:
+            self._start_command(v.id, 0)
+
+    def clock_note(self, now: float) -> str:
+        """How the mission clock started, or what it waits for (the view shows it)."""
+        if self.started is not None:
+            return "" if self.start_reason.startswith("every") else f"clock: {self.start_reason}"
+        waiting = [v.id for v in self.mission.vehicles if not self.mission_acked(v.id)]
+        left = max(0.0, self.start_timeout_s - (now - self.t0))
+        return f"clock waits for mission acks from {', '.join(waiting)} (at most {left:.0f} s)"
 
     def _cid(self, kind: str, who: str) -> str:
         return f"{self.tag}.{kind}.{who}.{next(self._seq)}"
@@ -257,11 +297,14 @@ class CommandTracker:
     def _mission_cid(self, vid: str) -> str:
         return f"{self.tag}.mission.{vid}.v{self.version}"
 
-    def _start_command(self, vid: str, index: int, not_before: float | None = None) -> None:
+    def _start_command(self, vid: str, index: int, not_before: float | None = None,
+                       cmd: Command | None = None, start: tuple[float, float] | None = None
+                       ) -> None:
         p = self.progress[vid]
         if p.command_id:
             self.outbox.drop(vid, p.command_id)
-        cmd = p.commands[index]
+        p.current, p.current_from = cmd, start
+        cmd = cmd or p.commands[index]
         p.index, p.started = index, None
         p.command_id = self._cid("cmd", vid)
         vc = vehicle_command(cmd, p.command_id, vid, self.frame)
@@ -288,7 +331,8 @@ class CommandTracker:
                 # vehicle processes remember a command id's outcome: a refused command is
                 # retried as a fresh command (new id) after retry_s
                 self.refusals[ack.sender] = ack.detail
-                self._start_command(ack.sender, p.index, not_before=now + self.outbox.retry_s)
+                self._start_command(ack.sender, p.index, not_before=now + self.outbox.retry_s,
+                                    cmd=p.current, start=p.current_from)
             return
         if p is not None and ack.command_id == p.command_id and p.started is None:
             p.started = now
@@ -310,7 +354,13 @@ class CommandTracker:
         was = self.alive.get(vehicle)
         self.alive[vehicle] = alive
         if alive and was is False and vehicle in self.progress:
-            self.outbox.reset(vehicle)  # restarted: mission + current command again
+            self.outbox.reset(vehicle)  # restarted: mission + current command again ...
+            if self.started is not None:  # ... resumed where the mission clock is
+                v = self.mission.vehicle(vehicle)
+                p = self.progress[vehicle]
+                i, cmd, start = resume(p.commands, v.start, self.mission_time(now))
+                if (i, cmd) != (p.index, p.current or p.commands[p.index]):
+                    self._start_command(vehicle, i, cmd=cmd, start=start)
         if alive and vehicle in self.progress:
             for e in self.outbox.pending(vehicle):
                 e.last_sent = None  # send now rather than at the next resend slot
@@ -345,7 +395,10 @@ class CommandTracker:
         return ids
 
     def tick(self, now: float) -> list[tuple[str, Message]]:
-        """Advance plans and the dropout schedule; what to publish now."""
+        """Start the clock when due, advance plans and the schedule; what to publish now."""
+        self._maybe_start(now)
+        if self.started is None:
+            return self.outbox.due(now)
         t = self.mission_time(now)
         while self._scheduled and self._scheduled[0].start <= t:
             spec: LinkSpec = self._scheduled.pop(0)
@@ -357,11 +410,11 @@ class CommandTracker:
             p = self.progress[v.id]
             if p.started is None or p.index >= len(p.commands) - 1:
                 continue
-            cmd = p.commands[p.index]
-            key = (v.id, p.index)
-            if key not in self._nominal:  # constant per command: a long plan is walked once
-                self._nominal[key] = expected_duration(
-                    cmd, command_start(p.commands, p.index, v.start))
+            cmd = p.current or p.commands[p.index]
+            key = (v.id, p.command_id)  # constant per command: a long plan is walked once
+            if key not in self._nominal:
+                start = p.current_from or command_start(p.commands, p.index, v.start)
+                self._nominal[key] = expected_duration(cmd, start)
             nominal = self._nominal[key]
             if is_complete(cmd, now - p.started, p.position, nominal):
                 self._start_command(v.id, p.index + 1)
@@ -384,7 +437,10 @@ class CommandTracker:
     def status(self, vid: str) -> str:
         """One short text: the vehicle's command and whether it is acknowledged."""
         p = self.progress[vid]
-        label = _label(p.commands[p.index], p.index, len(p.commands))
+        if self.started is None:
+            return "mission ok, waiting for the clock" if self.mission_acked(vid) else \
+                "waiting for the mission ack"
+        label = _label(p.current or p.commands[p.index], p.index, len(p.commands))
         e = self.outbox.entries.get((vid, p.command_id))
         if e is None or e.ok:
             return f"{label} ok"

@@ -38,6 +38,7 @@ class ViewInput:
     windows: tuple[tuple[float, float, dict[str, Any], str], ...] = ()  # active link loss
     events: tuple[str, ...] = ()  # recent log lines (newest last)
     mission_version: int | None = None  # the version the base station sends (None: unknown)
+    clock_note: str = ""  # what the mission clock waits for / how it started ("" = all acked)
 
 
 def _num(x: float | None, fmt: str = "{:7.1f}", none: str = "-") -> str:
@@ -106,6 +107,8 @@ def render(v: ViewInput) -> str:
         + (f"   !! {len(silent)} SILENT: {', '.join(silent)}" if silent else "")
         + (f"   !! OTHER MISSION: {', '.join(other)}" if other else ""),
     ]
+    if v.clock_note:
+        lines.append(v.clock_note)
     if v.windows:
         lines.append("LINK LOSS: " + "; ".join(_window_text(w, now) for w in v.windows))
     else:

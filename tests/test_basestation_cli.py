@@ -77,7 +77,7 @@ def test_base_resends_until_acked_records_and_stops_on_sigterm(tmp_path: Path) -
     run = tmp_path / "run"
     base = _pfleet("base", "--mission", str(MISSION1), "--run-dir", str(run), "--view", "plain",
                    "--listen", f"tcp/127.0.0.1:{pb}", "--connect", f"tcp/127.0.0.1:{pv}",
-                   "--no-multicast-scouting")
+                   "--no-multicast-scouting", "--start-timeout", "0")
     try:
         with _peer(pv) as mesh:
             # the vehicle ignores everything for 2.5 s, then acks
@@ -157,7 +157,7 @@ def test_restarted_vehicle_gets_mission_and_current_command_again(tmp_path: Path
     pb, pv = _port(), _port()
     base = _pfleet("base", "--mission", str(MISSION1), "--run-dir", str(tmp_path), "--no-view",
                    "--listen", f"tcp/127.0.0.1:{pb}", "--connect", f"tcp/127.0.0.1:{pv}",
-                   "--no-multicast-scouting")
+                   "--no-multicast-scouting", "--start-timeout", "0")
     try:
         with _peer(pv) as mesh:
             first = _serve(mesh, "a1", "agent", 3.5)  # acks everything
@@ -171,7 +171,9 @@ def test_restarted_vehicle_gets_mission_and_current_command_again(tmp_path: Path
             os.killpg(base.pid, signal.SIGKILL)
     c1 = [m for _, _, m in first if isinstance(m, VehicleCommand)]
     c2 = [m for _, _, m in second if isinstance(m, VehicleCommand)]
-    late = [t for t, _, m in first if isinstance(m, VehicleCommand) and t > 2.0]
+    sent = [t for t, _, m in first if isinstance(m, VehicleCommand)]
+    # relative to the first receipt: on a loaded machine the base may need > 2 s to start
+    late = [t for t in sent if t > sent[0] + 1.5]
     assert c1 and late == []  # acked early: no re-sends while it stayed up
     assert [m for _, _, m in second if isinstance(m, Mission)], "mission re-sent on restart"
     assert c2 and c2[0].command_id == c1[0].command_id and c2[0].kind == "station_keep"

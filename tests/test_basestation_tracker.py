@@ -12,6 +12,11 @@ from protocol import CommandAck, LinkCommand, VehicleCommand, decode, encode
 from protocol import Mission as MissionMsg
 
 
+def _tr(m, **kw) -> CommandTracker:
+    """A tracker whose mission clock starts at t0 (what most tests here are not about)."""
+    return CommandTracker(m, start_timeout_s=0.0, **kw)
+
+
 def _by_type(out, cls):
     return [(k, m) for k, m in out if isinstance(m, cls)]
 
@@ -24,13 +29,13 @@ def test_document_round_trips_and_goes_on_the_wire() -> None:
     for n in (1, 2, 3, 4):
         m = with_agents(sim.missions.load(n), 6)
         assert from_dict(to_document(m)) == m
-    tr = CommandTracker(sim.missions.load(1), t0=0.0)
+    tr = _tr(sim.missions.load(1), t0=0.0)
     (key, msg), *_ = _by_type(tr.tick(0.0), MissionMsg)
     assert decode(encode(msg)) == msg and key.endswith("/cmd/mission")
 
 
 def test_everyone_gets_mission_and_first_command_resent_until_acked() -> None:
-    tr = CommandTracker(sim.missions.load(1), t0=0.0)
+    tr = _tr(sim.missions.load(1), t0=0.0)
     out = tr.tick(0.0)
     cmds = _by_type(out, VehicleCommand)
     assert {m.target for _, m in cmds} == {"a1", "a2", "t"}
@@ -48,7 +53,7 @@ def test_everyone_gets_mission_and_first_command_resent_until_acked() -> None:
 
 
 def test_refused_command_retried_later_as_a_fresh_command() -> None:
-    tr = CommandTracker(sim.missions.load(1), t0=0.0, resend_s=1.0, retry_s=3.0)
+    tr = _tr(sim.missions.load(1), t0=0.0, resend_s=1.0, retry_s=3.0)
     out = tr.tick(0.0)
     ((_, c),) = [(k, m) for k, m in _by_type(out, VehicleCommand) if m.target == "a1"]
     tr.on_ack(CommandAck(c.command_id, "a1", False, "not armed"), 0.2)
@@ -61,7 +66,7 @@ def test_refused_command_retried_later_as_a_fresh_command() -> None:
 
 
 def test_restart_via_liveliness_resends_current_mission_and_command() -> None:
-    tr = CommandTracker(sim.missions.load(1), t0=0.0, version=7)
+    tr = _tr(sim.missions.load(1), t0=0.0, version=7)
     out = tr.tick(0.0)
     for k, m in out:
         who = k.split("/")[1]
@@ -79,7 +84,7 @@ def test_restart_via_liveliness_resends_current_mission_and_command() -> None:
 
 
 def test_late_vehicle_gets_commands_as_soon_as_it_appears() -> None:
-    tr = CommandTracker(sim.missions.load(1), t0=0.0, resend_s=10.0)
+    tr = _tr(sim.missions.load(1), t0=0.0, resend_s=10.0)
     tr.tick(0.0)
     assert tr.tick(0.5) == []
     tr.on_alive("t", True, 0.6)  # first appearance: no need to wait for the re-send slot
@@ -88,7 +93,7 @@ def test_late_vehicle_gets_commands_as_soon_as_it_appears() -> None:
 
 def test_plan_advances_when_complete() -> None:
     m = sim.missions.load(1)
-    tr = CommandTracker(m, t0=0.0)
+    tr = _tr(m, t0=0.0)
     out = tr.tick(0.0)
     ((_, c),) = [(k, x) for k, x in _by_type(out, VehicleCommand) if x.target == "t"]
     tr.on_ack(CommandAck(c.command_id, "t", True), 1.0)
@@ -109,7 +114,7 @@ def test_plan_advances_when_complete() -> None:
 
 def test_schedule_sends_link_commands_with_remaining_duration() -> None:
     m = sim.missions.load(1)
-    tr = CommandTracker(m, t0=100.0)
+    tr = _tr(m, t0=100.0)
     assert not _by_type(tr.tick(124.9), LinkCommand)
     links = _by_type(tr.tick(125.0), LinkCommand)
     assert sorted(k for k, _ in links) == ["pfleet/a1/cmd/link", "pfleet/a2/cmd/link"]
@@ -126,15 +131,15 @@ def test_schedule_sends_link_commands_with_remaining_duration() -> None:
 
 
 def test_schedule_entry_already_past_is_skipped_partial_is_shortened() -> None:
-    tr = CommandTracker(sim.missions.load(1), t0=0.0)
+    tr = _tr(sim.missions.load(1), t0=0.0)
     links = _by_type(tr.tick(30.0), LinkCommand)  # 5 s into the first 10 s window
     assert links and all(x.spec["duration"] == pytest.approx(5.0) for _, x in links)
-    tr2 = CommandTracker(sim.missions.load(1), t0=0.0)
+    tr2 = _tr(sim.missions.load(1), t0=0.0)
     assert not _by_type(tr2.tick(50.0), LinkCommand)
 
 
 def test_inject_targets_receivers_only() -> None:
-    tr = CommandTracker(with_agents(sim.missions.load(1), 3), t0=0.0)
+    tr = _tr(with_agents(sim.missions.load(1), 3), t0=0.0)
     spec = {
         "links": ["a1>a2", "a3>a2"],
         "model": "bernoulli",
@@ -152,3 +157,66 @@ def test_inject_targets_receivers_only() -> None:
 def test_outbox_ignores_unknown_acks() -> None:
     ob = Outbox()
     assert ob.ack(CommandAck("x", "y", True), 0.0) is None
+
+
+def _ack_missions(tr: CommandTracker, out, now: float, who=None) -> None:
+    for k, msg in _by_type(out, MissionMsg):
+        vid = k.split("/")[1]
+        if who is None or vid in who:
+            tr.on_ack(CommandAck(msg.mission_id, vid, True), now)
+
+
+def test_mission_clock_starts_when_every_vehicle_acked_the_mission() -> None:
+    m = sim.missions.load(1)
+    tr = CommandTracker(m, t0=0.0)
+    out = tr.tick(0.0)
+    assert not _by_type(out, VehicleCommand) and len(_by_type(out, MissionMsg)) == 3
+    assert tr.mission_time(0.0) == 0.0 and "waits for mission acks from a1, a2, t" in \
+        tr.clock_note(0.0)
+    _ack_missions(tr, out, 2.0, {"a1", "t"})
+    assert not _by_type(tr.tick(2.0), VehicleCommand)
+    assert tr.status("a1") == "mission ok, waiting for the clock"
+    assert tr.status("a2") == "waiting for the mission ack"
+    _ack_missions(tr, tr.tick(3.0), 3.5, {"a2"})
+    cmds = _by_type(tr.tick(4.0), VehicleCommand)
+    assert {c.target for _, c in cmds} == {"a1", "a2", "t"}
+    assert tr.started == 4.0 and tr.mission_time(10.0) == 6.0 and tr.clock_note(10.0) == ""
+    # the dropout schedule runs on the mission clock: first window at 25 s of it
+    assert not _by_type(tr.tick(28.9), LinkCommand) and _by_type(tr.tick(29.0), LinkCommand)
+
+
+def test_mission_clock_starts_on_the_timeout_naming_who_did_not_ack() -> None:
+    tr = CommandTracker(sim.missions.load(1), t0=100.0, start_timeout_s=30.0)
+    _ack_missions(tr, tr.tick(100.0), 101.0, {"a1", "t"})
+    assert not _by_type(tr.tick(129.0), VehicleCommand)
+    assert {c.target for _, c in _by_type(tr.tick(131.0), VehicleCommand)} == {"a1", "a2", "t"}
+    assert tr.started == 130.0  # the clock started at the timeout, not at the late tick
+    assert tr.clock_note(131.0) == "clock: timeout after 30 s, no mission ack from a2"
+    assert "mission clock started: timeout" in " ".join(tr.outbox.log)
+
+
+def test_restarted_vehicle_resumes_its_plan_where_the_mission_clock_is() -> None:
+    """Mission 1's target: 2 round trips of 60 m at 1 m/s, then a hold. Restarted 75 s
+    into the clock, it goes on from the leg it should be on, not from the list's start."""
+    m = sim.missions.load(1)
+    tr = _tr(m, t0=0.0)
+    out = tr.tick(0.0)
+    _ack_missions(tr, out, 0.1)
+    (first,) = [c for _, c in _by_type(out, VehicleCommand) if c.target == "t"]
+    tr.on_ack(CommandAck(first.command_id, "t", True), 0.1)
+    tr.on_alive("t", True, 0.2)
+    tr.on_alive("t", False, 70.0)
+    tr.on_alive("t", True, 75.0)
+    (again,) = [c for _, c in _by_type(tr.tick(75.0), VehicleCommand) if c.target == "t"]
+    assert again.command_id != first.command_id and again.kind == "waypoints"
+    pts = [tuple(m.frame.to_local(*p)) for p in again.params["points"]]
+    # 75 s = one 60 m leg out + 15 m back: on the 2nd leg (b -> a), 3 points to go
+    assert len(pts) == 3 and len(first.params["points"]) == 5
+    assert pts[0] == pytest.approx((-5.0, 45.0), abs=1e-6)
+    assert tr.progress["t"].current_from == pytest.approx((40.0, 45.0))
+    # a station keep with a duration resumes with what is left of it
+    from basestation.plan import StationKeep, resume
+
+    cmds = [StationKeep(0.0, 0.0, 2.0, 10.0), StationKeep(5.0, 5.0, 2.0, None)]
+    assert resume(cmds, (0.0, 0.0), 4.0) == (0, StationKeep(0.0, 0.0, 2.0, 6.0), (0.0, 0.0))
+    assert resume(cmds, (0.0, 0.0), 40.0)[0] == 1

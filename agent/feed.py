@@ -53,23 +53,23 @@ from protocol.messages import (
     TileMessage,
     VehicleState,
 )
+from protocol.topics import (
+    LOCAL_BEARING,
+    LOCAL_DROP,
+    LOCAL_DROPOUT,
+    LOCAL_MISSION,
+    LOCAL_MISSION_APPLIED,
+    LOCAL_OWN_STATE,
+    LOCAL_REJECT,
+    LOCAL_STEP,
+    LOCAL_STEP_OUT,
+    local_topic,
+)
 
-#: Inputs that never went on the mesh (``local/{vehicle}/{name}``).
-LOCAL_STEP = "step"
-LOCAL_OWN_STATE = "own_state"
-LOCAL_BEARING = "bearing"
-LOCAL_DROPOUT = "dropout"
-LOCAL_MISSION = "mission"
-#: Outputs recorded only locally.
-LOCAL_DROP = "drop"  # {"sender", "filter", "reason", "kind"}: a consensus message the core refused
-LOCAL_REJECT = "reject"  # {"key", "kind", "error", "size"}: a payload that failed validation
-LOCAL_STEP_OUT = "step_out"  # per step: index, released, applied, dropout, rejected
-LOCAL_MISSION_APPLIED = "mission_applied"  # {"mission_id", "version", "index"}: the switch
-
-
-def local_topic(vehicle: str, name: str) -> str:
-    """Topic of a local (never on the mesh) record of ``vehicle``."""
-    return f"local/{vehicle}/{name}"
+#: Local topics (``local/{vehicle}/{name}``) are defined once, in :mod:`protocol.topics`.
+__all__ = ["LOCAL_BEARING", "LOCAL_DROP", "LOCAL_DROPOUT", "LOCAL_MISSION",
+           "LOCAL_MISSION_APPLIED", "LOCAL_OWN_STATE", "LOCAL_REJECT", "LOCAL_STEP",
+           "LOCAL_STEP_OUT", "Fed", "consensus_payload", "feed", "feed_local", "local_topic"]
 
 
 @dataclass(frozen=True)

@@ -72,6 +72,7 @@ from protocol.messages import (
     VehicleState,
 )
 from protocol.peers import PeerWatch
+from protocol.topics import LOCAL_LIVELINESS
 
 log = logging.getLogger("pfleet.agent")
 
@@ -219,7 +220,7 @@ class AgentNode:
         if isinstance(item, TransportChange):
             return
         if isinstance(item, LivelinessEvent):
-            self._record(local_topic(self.id, "liveliness"),
+            self._record(local_topic(self.id, LOCAL_LIVELINESS),
                          {"key": item.key, "alive": item.alive}, t_ns)
             return
         msg = item.message

@@ -28,6 +28,7 @@ from agent.feed import (
     LOCAL_STEP,
     feed,
     feed_local,
+    local_topic,
 )
 from agent.linkemu import LinkSpec
 from protocol.keys import Keys
@@ -39,7 +40,7 @@ _MESH_INPUTS = ("state", "particles", "tiles", "cmd/link")
 
 def is_core_input(keys: Keys, vehicle: str, topic: str) -> bool:
     """Whether a log topic is one of ``vehicle``'s core inputs."""
-    local = f"local/{vehicle}/"
+    local = local_topic(vehicle, "")
     if topic.startswith(local):
         return topic[len(local):] in _LOCAL_INPUTS
     info = keys.parse(topic)
@@ -67,7 +68,7 @@ def replay(
     keys = Keys(cfg.prefix)
     core = AgentCore(replace(cfg), seed=seed)  # its missions come from the log
     pending = sorted(extra_links, key=lambda x: x[0])
-    local = f"local/{cfg.vehicle.id}/"
+    local = local_topic(cfg.vehicle.id, "")
     for rec in core_inputs(path, keys, cfg.vehicle.id):
         t = rec.log_time_ns / 1e9
         while pending and pending[0][0] <= t:

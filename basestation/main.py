@@ -38,6 +38,7 @@ from basestation.tracker import START_TIMEOUT_S, CommandTracker
 from basestation.view import ViewInput, render
 from protocol import Health, Keys, LinkCommand, Message
 from protocol.peers import PeerWatch
+from protocol.topics import BASE_EVENTS, BASE_LIVELINESS, BASE_REJECTED
 
 LOOP_S = 0.05
 VIEW_S = 1.0
@@ -121,7 +122,7 @@ class BaseStation:
         if isinstance(item, TransportChange):
             return
         if isinstance(item, LivelinessEvent):
-            self.log.write("local/liveliness", {"key": item.key, "alive": item.alive},
+            self.log.write(BASE_LIVELINESS, {"key": item.key, "alive": item.alive},
                            log_time_ns=item.recv_time_ns)
             info = item.info
             if info is not None and info.kind == "alive":
@@ -131,7 +132,7 @@ class BaseStation:
                                    f"{'joined' if item.alive else 'LEFT'}")
             return
         if item.message is None:
-            self.log.write("local/rejected", {"key": item.key, "error": item.error or "",
+            self.log.write(BASE_REJECTED, {"key": item.key, "error": item.error or "",
                                               "size": len(item.payload)},
                            log_time_ns=item.recv_time_ns)
             self.monitor.on_reject(item.key, item.error or "")
@@ -170,7 +171,7 @@ class BaseStation:
                 self.log.write(key, data)
         if self.tracker.started is not None and not self.clock_logged:
             self.clock_logged = True
-            self.log.write("local/base", {"event": "clock", "time": self.tracker.started,
+            self.log.write(BASE_EVENTS, {"event": "clock", "time": self.tracker.started,
                                           "reason": self.tracker.start_reason})
         self.events.extend(f"{time.strftime('%H:%M:%S')} {e}" for e in self.tracker.outbox.log)
         self.tracker.outbox.log.clear()
@@ -260,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
         mesh.watch_transports(inbox)
         base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every,
                            args.start_timeout)
-        log.write("local/base", {"event": "start", "t0": t0, "mission": mission.name,
+        log.write(BASE_EVENTS, {"event": "start", "t0": t0, "mission": mission.name,
                                  "dropouts": [list(map(str, (d.start, d.duration)))
                                               for d in mission.dropouts]})
         while not stop.is_set():
@@ -271,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
                 base.handle(item, time.time())
             base.tick(time.time())
             inbox.wait(LOOP_S)
-        log.write("local/base", {"event": "stop", "time": time.time()})
+        log.write(BASE_EVENTS, {"event": "stop", "time": time.time()})
         if view != "none":
             base.draw(time.time())
     return 0

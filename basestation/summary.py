@@ -38,6 +38,7 @@ from typing import Any
 from protocol import Estimate, Health, Keys, LinkCommand, VehicleState
 from protocol.log import read_log
 from protocol.peers import SENDER_KINDS, SILENT_AFTER_S, Outage, outages
+from protocol.topics import LOCAL_DROP, local_topic
 
 WARMUP_S = 10.0
 WINDOW_SLACK_S = 0.5
@@ -133,7 +134,7 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
                 elif (info is not None and info.kind in ("particles", "tiles")
                       and info.owner != a and info.filter is not None):
                     received[info.filter] += 1
-                elif r.topic == f"local/{a}/drop" and isinstance(r.data, dict):
+                elif r.topic == local_topic(a, LOCAL_DROP) and isinstance(r.data, dict):
                     drops[str(r.data.get("filter"))].append(r.log_time_ns / 1e9)
                 elif isinstance(m, Health) and m.process == a:
                     health = m

@@ -234,7 +234,7 @@ class CommandTracker:
         self.version = max(1, int(t0)) if version is None else version
         self.document = to_document(mission)
         self.progress = {v.id: VehicleProgress(plan_commands(v)) for v in mission.vehicles}
-        self._nominal: dict[tuple[str, int], float | None] = {}  # (vehicle, command index)
+        self._nominal: dict[tuple[str, str], float | None] = {}  # (vehicle, command id)
         self.alive: dict[str, bool] = {}
         self.refusals: dict[str, str] = {}  # vehicle -> last refusal of its current command
         self._seq = itertools.count(1)

@@ -33,6 +33,7 @@ import numpy as np
 from agent.mission import Mission, Vehicle
 from agent.sensor import SimulatedDoa
 from basestation.plan import FollowWaypoints, StationKeep, expected_duration, plan_commands
+from protocol.topics import LOCAL_OWN_STATE, LOCAL_STEP, local_topic
 from sim.usv import Autopilot, ItemKind, MissionItem, UsvParams
 
 #: seconds of sub-tick the sensor uses to be "due" at the tick (float slack)
@@ -252,8 +253,8 @@ def write_run(run_dir: str | Path, sim: SimRun, mission_file: str | Path,
             tr, b, w = sim.tracks[a], sim.bearings[a], writers[a]
             for i in range(tr.t.size):  # own state fed to the core every step
                 t = float(tr.t[i])
-                w.write(f"local/{a}/own_state", _state_msg(tr, i), _ns(t))
-                w.write(f"local/{a}/step", {"t_ns": _ns(t)}, _ns(t))
+                w.write(local_topic(a, LOCAL_OWN_STATE), _state_msg(tr, i), _ns(t))
+                w.write(local_topic(a, LOCAL_STEP), {"t_ns": _ns(t)}, _ns(t))
             for j in range(b.t.size):
                 w.write(keys.bearing(a), Bearing(a, float(b.t[j]), float(b.bearing[j]),
                                                  float(b.sigma[j]), float(b.pos[j, 0]),

@@ -176,7 +176,7 @@ def load_run(run_dir: str | Path) -> RunInputs:
             m = rec.message
             if isinstance(m, VehicleState):
                 if m.vehicle == v.id:  # what the core got (local/) beats what it published
-                    d = st if rec.topic.startswith("local/") else st_pub
+                    d = st if rec.topic == local_topic(v.id, LOCAL_OWN_STATE) else st_pub
                     d.setdefault(m.time, (m.time, m.east, m.north, m.heading))
                 elif m.vehicle == target:
                     truth.setdefault(m.time, (m.east, m.north))
@@ -476,7 +476,7 @@ def _events(inputs: RunInputs, agent: str) -> list[tuple]:
 
 def _feed(core: AgentCore, keys: Keys, e: tuple) -> None:
     t, _order, topic, msg = e
-    local = f"local/{core.id}/"
+    local = local_topic(core.id, "")
     if topic.startswith(local):
         feed_local(core, topic[len(local):], msg, t)
     else:

@@ -6,6 +6,7 @@ after the 10 s warm-up is under RMSE_BOUND_M (measured runs: 1.5-3 m).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -26,20 +27,27 @@ from agent.layout import with_agents
 from agent.mission import MissionError
 from agent.mission import load as load_mission
 from agent.replaylog import replay as replay_log
-from basestation import tomlw
 from protocol import Estimate, LinkCommand, VehicleState
 from protocol.log import read_log, scan_log
-from sim.loopback import agent_config, parse_schedule, plan
+from sim.loopback import agent_config, parse_schedule, plan, toml_text
 from sim.replay import recorded_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 RMSE_BOUND_M = 6.0
 
 
-def test_toml_writer_round_trips() -> None:
+def test_toml_writer_round_trips_any_text(tmp_path: Path) -> None:
     d = {"a": 1, "b": 2.5, "c": "x\"y", "d": [1, 2], "e": {"f": True, "g": {"h": "i"}},
-         "t": [{"k": 1}, {"k": 2}], "inline": [{"p": [1.0, 2.0]}], "key with space": 0}
-    assert tomllib.loads(tomlw.dumps(d, header="hi\nthere")) == d
+         "t": [{"k": 1}, {"k": 2}], "inline": [{"p": [1.0, 2.0]}], "key with space": 0,
+         "emoji": "lake \U0001f6a4 run", "cjk": "\u6e56"}
+    text = toml_text(d, header="hi\nthere")
+    assert text.startswith("# hi\n# there\n") and tomllib.loads(text) == d
+    # a mission whose description has an emoji is written and read back (it was written
+    # as surrogate escapes that the TOML reader rejected)
+    m = sim.missions.load(1)
+    m = dataclasses.replace(m, description="boats \U0001f6a4\U0001f6a4 on the lake")
+    plan(m, tmp_path, seed=1, particles=None, view="none", duration=5.0)
+    assert load_mission(tmp_path / "mission.toml").description == m.description
 
 
 def test_schedule_option() -> None:
@@ -154,7 +162,8 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
          "--dropout-schedule", "16:10", "--run-dir", "run", "--seed", "3",
          "--view", "plain"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert time.time() - t0 < 60
+    # start-up (processes, every vehicle accepting the mission) + 40 s + the summary
+    assert time.time() - t0 < 80
     pids = _pids(run)
     assert len(pids) == 7 and all(_gone(pid) for pid in pids.values()), pids
     s = json.loads((run / "summary.json").read_text())

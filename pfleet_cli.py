@@ -2,6 +2,9 @@
 
 Every subcommand module exposes ``main(argv: list[str] | None) -> int`` with its own
 argparse parser (``prog="pfleet <name>"``), so ``pfleet <name> --help`` explains it.
+``pfleet --version`` prints the installed version. Exit codes of every command
+(:mod:`agent.clitools`): 0 done, 1 runtime failure, 2 bad input, 130 Ctrl-C (a command
+without its own signal handling is stopped here with 130).
 """
 
 from __future__ import annotations
@@ -25,9 +28,25 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def version() -> str:
+    """The installed distribution's version (the source tree's pyproject if not installed)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("pfleet")
+    except PackageNotFoundError:
+        import tomllib
+        from pathlib import Path
+
+        pyproject = Path(__file__).resolve().parent / "pyproject.toml"
+        return str(tomllib.loads(pyproject.read_text())["project"]["version"])
+
+
 def _usage() -> str:
     width = max(map(len, COMMANDS))
-    lines = ["usage: pfleet <command> [options]   (pfleet <command> --help for more)", ""]
+    lines = ["usage: pfleet <command> [options]   (pfleet <command> --help for more)",
+             "       pfleet --version", ""]
     lines += [f"  {name:<{width}}  {desc}" for name, (_, desc) in COMMANDS.items()]
     return "\n".join(lines)
 
@@ -37,12 +56,19 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0
+    if argv[0] in ("-V", "--version"):
+        print(f"pfleet {version()}")
+        return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"pfleet: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        return int(module.main(rest) or 0)
+    except KeyboardInterrupt:
+        print(f"pfleet {name}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

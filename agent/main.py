@@ -2,8 +2,8 @@
 
 Thin: parse arguments, load the config, install SIGINT/SIGTERM handlers that set a stop
 event, run :class:`agent.node.AgentNode`. The node closes the vehicle link, the Zenoh
-session and the log within 2 s of the signal. Exit codes: 0 clean stop, 2 bad config,
-1 runtime failure.
+session and the log within 2 s of the signal. Exit codes: 0 clean stop (SIGTERM), 130
+after Ctrl-C (SIGINT), 2 bad config, 1 runtime failure.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
+from agent.clitools import EXIT_INTERRUPTED
 from agent.config import ConfigError, load_config
 
 
@@ -60,14 +61,18 @@ def main(argv: list[str] | None = None) -> int:
 
     stop = threading.Event()
 
+    got: list[int] = []
+
     def on_signal(signum: int, _frame: object) -> None:
         logging.getLogger("pfleet.agent").info("signal %d: stopping", signum)
+        got.append(signum)
         stop.set()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
-        return AgentNode(cfg, stop).run()
+        rc = AgentNode(cfg, stop).run()
+        return EXIT_INTERRUPTED if rc == 0 and signal.SIGINT in got else rc
     except Exception as e:
         logging.getLogger("pfleet.agent").exception("agent failed: %s", e)
         return 1

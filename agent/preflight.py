@@ -54,6 +54,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agent.clitools import add_log_level, deprecated_alias, setup_logging
+
 CHECKS = ("config", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
 PASS, WARN, FAIL, SKIP = "pass", "warn", "fail", "skip"
 #: Rough recording volume of one agent with the default three filters, MB per hour
@@ -402,7 +404,7 @@ def _gather_mesh(cfg: Any, a: argparse.Namespace) -> tuple[dict[str, str], set[s
         inbox = Inbox(maxlen=10_000)
         mesh.subscribe(keys.state(), inbox)
         mesh.subscribe(keys.health(), inbox)
-        end = time.monotonic() + a.listen
+        end = time.monotonic() + a.listen_for
         while time.monotonic() < end:
             inbox.wait(0.1)
             for item in inbox.drain():
@@ -487,7 +489,7 @@ def gather(a: argparse.Namespace) -> list[Check]:
         else:
             expect = [x for x in a.expect.split(",") if x] if a.expect else []
             checks.append(check_peers(cfg.vehicle.id, endpoints, members, expect))
-            checks.append(check_clock(offsets, a.max_clock_offset, a.listen))
+            checks.append(check_clock(offsets, a.max_clock_offset, a.listen_for))
         checks = [c if c.name not in skip else Check(c.name, SKIP, "--skip") for c in checks]
     else:
         checks += [Check("peers", SKIP, "--skip"), Check("clock", SKIP, "--skip")]
@@ -525,8 +527,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = ap.add_argument_group("mesh")
     g.add_argument("--peer-timeout", type=float, default=2.0, metavar="S",
                    help="TCP connect / liveliness query timeout (default 2)")
-    g.add_argument("--listen", type=float, default=3.0, metavar="S",
+    g.add_argument("--listen-for", dest="listen_for", type=float, default=3.0, metavar="S",
                    help="listen this long for peers' messages (clock offset, default 3)")
+    deprecated_alias(g, "--listen", "--listen-for", "listen_for", type=float)
     g.add_argument("--expect", default="", metavar="ID[,ID]",
                    help="fleet members that must be seen (e.g. a2,t,base)")
     g.add_argument("--max-clock-offset", type=float, default=0.25, metavar="S",
@@ -540,13 +543,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "systemd units use /var/lib/pfleet/runs)")
     g.add_argument("--min-free-mb", type=float, default=2048.0, metavar="MB",
                    help="free space needed (default 2048)")
+    add_log_level(ap, "WARNING")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point (``pfleet preflight``)."""
     a = build_parser().parse_args(argv)
-    for name in ("heartbeat_timeout", "gps_timeout", "peer_timeout", "listen",
+    setup_logging(a.log_level)
+    for name in ("heartbeat_timeout", "gps_timeout", "peer_timeout", "listen_for",
                  "max_clock_offset", "sensor_listen"):
         v = getattr(a, name)
         if not (math.isfinite(v) and v > 0):

@@ -45,10 +45,13 @@ def zenoh_spec(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def stop_event() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (main thread only)."""
+    """An event set by SIGINT or SIGTERM (main thread only); ``ev.signum`` says which
+    (Ctrl-C exits 130, SIGTERM 0)."""
     ev = threading.Event()
+    ev.signum = None  # type: ignore[attr-defined]
 
     def handler(signum: int, _frame: Any) -> None:
+        ev.signum = signum  # type: ignore[attr-defined]
         ev.set()
 
     signal.signal(signal.SIGINT, handler)

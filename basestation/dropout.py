@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from agent.clitools import add_log_level, deprecated_alias, setup_logging
 from agent.mission import MissionError, parse_links
 from basestation.cli_common import add_zenoh_args, zenoh_spec
 from basestation.tracker import Entry, Outbox, receivers
@@ -84,14 +85,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     m.add_argument("--latency", metavar="MS[,JITTER_MS]", help="added latency (and jitter)")
     m.add_argument("--range", type=float, metavar="M", help="drop beyond M metres")
     m.add_argument("--clear", action="store_true", help="remove every rule on the links")
-    p.add_argument("--agents", default=None, metavar="a1,a2",
-                   help="receivers to address (default: agents found by liveliness)")
+    p.add_argument("--ids", dest="ids", default=None, metavar="a1,a2",
+                   help="agent ids to address (default: agents found by liveliness)")
+    deprecated_alias(p, "--agents", "--ids", "ids")
+    add_log_level(p, "WARNING")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="give up waiting for acks after S seconds (default 5)")
     p.add_argument("--run-dir", default=None, metavar="DIR",
                    help="write DIR/dropout-<time>.mcap; read endpoints from DIR/fleet.json")
     add_zenoh_args(p)
     args = p.parse_args(argv)
+    if getattr(args, "ids", None) and all(x.strip().isdigit() for x in args.ids.split(",")):
+        p.error(f"--ids takes agent ids (a1,a2), got {args.ids!r}; --agents is a count of "
+                "agents in the other commands")
     if not args.clear and (args.for_s is None or args.for_s <= 0):
         p.error("--for SECONDS (> 0) is required unless --clear")
     return args
@@ -112,6 +118,7 @@ def _fleet_endpoints(run_dir: str | None) -> tuple[list[str], str | None]:
 
 def run(args: argparse.Namespace) -> int:
     """Send, wait for acks, report; returns the exit code."""
+    setup_logging(args.log_level)
     from protocol.inbox import Inbox
     from protocol.log import LogWriter
     from protocol.mesh import Mesh
@@ -138,8 +145,8 @@ def run(args: argparse.Namespace) -> int:
         with Mesh(zenoh_spec(args), keys) as mesh:
             inbox = Inbox()
             mesh.subscribe(keys.ack(), inbox)
-            if args.agents:
-                agents = [a for a in args.agents.split(",") if a]
+            if args.ids:
+                agents = [a for a in args.ids.split(",") if a]
             else:
                 time.sleep(0.5)  # let the session connect before asking who is there
                 agents = sorted({keys.parse(k).owner for k in
@@ -147,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
             targets = receivers(spec["links"], agents)
             if not targets:
                 print("pfleet dropout: no receiving agent found (is the fleet running? "
-                      "try --connect / --run-dir / --agents)", file=sys.stderr)
+                      "try --connect / --run-dir / --ids)", file=sys.stderr)
                 return 1
             end = time.time() + spec["duration"] if spec["duration"] is not None else None
             ob = Outbox(resend_s=0.5, retry_s=1.0)

@@ -25,11 +25,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from agent.clitools import EXIT_INTERRUPTED, add_log_level, setup_logging
 from agent.layout import with_agents
 from agent.mission import MissionError, load
 from basestation.cli_common import add_zenoh_args, stop_event, zenoh_spec
@@ -75,6 +77,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="validate the mission (filters through the estimator factory) and "
                         "exit: 0 valid, 2 invalid (the message names the bad key)")
     add_zenoh_args(p)
+    add_log_level(p)
     return p.parse_args(argv)
 
 
@@ -214,11 +217,12 @@ class BaseStation:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run until stopped; returns the exit code."""
+    """Run until stopped; returns the exit code (0, 2 bad input, 130 Ctrl-C)."""
     from protocol.inbox import Inbox
     from protocol.log import LogWriter
     from protocol.mesh import Mesh, MeshConfigError
 
+    setup_logging(args.log_level)
     try:
         mission = load(args.mission)
         if args.agents is not None:
@@ -275,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
         log.write(BASE_EVENTS, {"event": "stop", "time": time.time()})
         if view != "none":
             base.draw(time.time())
-    return 0
+    return EXIT_INTERRUPTED if getattr(stop, "signum", None) == signal.SIGINT else 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,6 +24,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from agent.clitools import EXIT_USAGE, add_log_level, setup_logging
 from sim.evaluation.metrics import BASELINE_WINDOW_S, RECOVERY_FACTOR, SINGULAR_THRESHOLD
 from sim.evaluation.progress import Progress
 from sim.evaluation.sweep import DURATIONS_S, SweepConfig, TaskResult, run_doc, run_task
@@ -75,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-events", action="store_true",
                    help="leave the per-event list out of results.json")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_log_level(p, "WARNING")
     return p
 
 
@@ -114,12 +116,13 @@ def run_tasks(tasks: list[tuple[str, str]], cfg: SweepConfig, workers: int,
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
     t_start = time.perf_counter()
     runs = [str(Path(r).resolve()) for r in args.runs]
     for r in runs:
         if not (Path(r) / "mission.toml").exists():
             print(f"pfleet evaluate: {r}: not a run directory (no mission.toml)", file=sys.stderr)
-            return 1
+            return EXIT_USAGE
     durations = () if args.no_sweep else tuple(sorted(set(args.durations)))
     cfg = SweepConfig(durations=durations, every=args.every,
                       recovery_window=args.recovery_window, seed=args.seed,
@@ -129,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         tasks = _tasks(runs, args.filters)
     except ValueError as e:
         print(f"pfleet evaluate: {e}", file=sys.stderr)
-        return 1
+        return EXIT_USAGE
     workers = max(1, min(args.workers, len(tasks)))
     progress = Progress(len(tasks), "replaying", enabled=not args.quiet)
     progress.update(0)

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.clitools import EXIT_USAGE, add_log_level, deprecated_alias, setup_logging
 from agent.mission import Mission, Vehicle
 from agent.sensor import SimulatedDoa
 from basestation.plan import FollowWaypoints, StationKeep, expected_duration, plan_commands
@@ -308,10 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
         "kinematics (sim/usv.py) flying the mission plans, simulated DoA bearings, no "
         "network. Writes RUN_DIR/<vehicle>.mcap and RUN_DIR/mission.toml.",
     )
-    g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--mission", type=int, choices=(1, 2, 3, 4),
-                   help="one of the paper's missions (sim/missions/missionN.toml)")
-    g.add_argument("--mission-file", help="any mission TOML file")
+    p.add_argument("--mission", metavar="N|FILE",
+                   help="one of the paper's missions 1-4 (sim/missions/missionN.toml) or a "
+                        "mission file")
+    deprecated_alias(p, "--mission-file", "--mission", "mission")
     p.add_argument("--duration", type=float, required=True, metavar="S",
                    help="seconds of simulated time (plans are repeated to fill it)")
     p.add_argument("--agents", type=int, default=2, metavar="K",
@@ -320,26 +321,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inputs-only", action="store_true",
                    help="record only what the cores consume (no estimates/gossip): faster")
     p.add_argument("--particles", type=int, help="particle count of the recorded filters")
-    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
+    p.add_argument("--run-dir", dest="run_dir", metavar="DIR",
+                   help="run directory to write")
+    deprecated_alias(p, "--out", "--run-dir", "run_dir")
+    add_log_level(p, "WARNING")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    p = build_parser()
+    args = p.parse_args(argv)
+    for need, flag in ((args.mission, "--mission"), (args.run_dir, "--run-dir")):
+        if need is None:
+            p.error(f"the following arguments are required: {flag}")
+    setup_logging(args.log_level)
     from agent.mission import load as load_mission_file
     from sim import missions
 
-    path = missions.path(args.mission) if args.mission else Path(args.mission_file)
+    m = str(args.mission)
     try:
+        path = missions.path(int(m)) if m.isdigit() else Path(m)
         mission = load_mission_file(path)
-        sim = simulate(mission, args.duration, args.agents, args.seed)
-        write_run(args.out, sim, path, with_filters=not args.inputs_only,
-                  particles=args.particles)
     except (OSError, ValueError) as e:
+        print(f"pfleet generate: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        sim = simulate(mission, args.duration, args.agents, args.seed)
+        write_run(args.run_dir, sim, path, with_filters=not args.inputs_only,
+                  particles=args.particles)
+    except ValueError as e:
+        print(f"pfleet generate: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as e:
         print(f"pfleet generate: {e}", file=sys.stderr)
         return 1
     print(f"{mission.name}: {args.duration:g} s, agents {', '.join(sim.agents)}, "
-          f"target {sim.target} -> {args.out}")
+          f"target {sim.target} -> {args.run_dir}")
     return 0
 
 

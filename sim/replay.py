@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.applied import applied
+from agent.clitools import EXIT_USAGE, add_log_level, setup_logging
 from agent.config import AgentConfig, parse_config
 from agent.core import AgentCore, StepOutput
 from agent.feed import (
@@ -533,14 +534,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--particles", type=int, help="override the particle count")
     p.add_argument("--duration", type=float, help="replay only the first SECONDS")
     p.add_argument("--out", required=True, help="output directory")
+    add_log_level(p, "WARNING")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
     if (args.dropout is None) != (args.every is None):
         print("pfleet replay: --dropout and --every go together", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     if args.dropout is not None and args.dropout_schedule:
         print("pfleet replay: --dropout/--every or --dropout-schedule, not both",
               file=sys.stderr)
@@ -557,9 +560,9 @@ def main(argv: list[str] | None = None) -> int:
             links = []
         res = replay(inputs, filters, links=links, seed=args.seed, particles=args.particles,
                      duration=args.duration)
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError) as e:  # no such run, a bad log / mission / option
         print(f"pfleet replay: {e}", file=sys.stderr)
-        return 1
+        return EXIT_USAGE
     save(args.out, inputs, res, {"seed": args.seed, "particles": args.particles})
     print(f"replayed {res.simulated_s:.0f} s x {len(res.agents)} agents x "
           f"{len(res.filters)} filters in {res.wall_s:.1f} s: "

@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         stale = not have.exists() or have.read_text() != missions.path(n).read_text()
         if stale:  # (re)generate when missing or when the mission file changed since
             rc = generate.main(["--mission", str(n), "--duration", str(a.duration),
-                                "--inputs-only", "--seed", "0", "--out", str(d)])
+                                "--inputs-only", "--seed", "0", "--run-dir", str(d)])
             if rc:
                 return rc
         runs.append(str(d))

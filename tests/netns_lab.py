@@ -166,15 +166,28 @@ class NetnsLab:
         _ip("link", "del", self.bridge, check=False)
 
 
-def deploy_vehicle_config(vid: str, num_particles: int = 2000) -> str:
+def deploy_vehicle_config(vid: str, num_particles: int = 2000, *, cache: Path,
+                          seed_mission: bool = False) -> str:
     """The shipped ``deploy/config/<vid>.toml`` with the lab's edits: the autopilot on the
-    namespace's own ``udpin:127.0.0.1:14550`` (what mavlink-router would feed) and
-    ``num_particles``."""
+    namespace's own ``udpin:127.0.0.1:14550`` (what mavlink-router would feed) and the
+    mission cache at ``cache`` (never the host's /var/lib/pfleet). ``seed_mission``: put
+    the shipped mission (with ``num_particles``) in that cache, as if accepted before, so
+    the vehicle runs it without a base station."""
     text = (_ROOT / "deploy" / "config" / f"{vid}.toml").read_text()
     text, n = re.subn(r"^endpoint = .*$", 'endpoint = "udpin:127.0.0.1:14550"', text,
                       flags=re.M)
     assert n == 1
-    return text.replace("num_particles = 2000", f"num_particles = {num_particles}")
+    text, n = re.subn(r"^mission_cache = .*$", f'mission_cache = "{cache}"', text, flags=re.M)
+    assert n == 1
+    if seed_mission:
+        from agent.mission import parse, to_document
+        from agent.mission_cache import store
+        from protocol.messages import Mission
+
+        mission_text = (_ROOT / "deploy" / "config" / "mission.toml").read_text()
+        m = parse(mission_text.replace("num_particles = 2000", f"num_particles = {num_particles}"))
+        store(cache, Mission(m.name, 1, to_document(m)))
+    return text
 
 
 class Procs:

@@ -34,3 +34,57 @@ def test_each_command_has_main_and_help(name):
     )
     assert r.returncode == 0, r.stderr
     assert f"pfleet {name}" in r.stdout
+
+
+LONG_RUNNING = ("agent", "base", "dropout", "evaluate", "generate", "loopback", "preflight",
+                "replay", "vehicle-sim")
+
+
+def test_version_and_log_level_everywhere(capsys):
+    assert pfleet_cli.main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"pfleet {pfleet_cli.version()}"
+    for name in LONG_RUNNING:  # --log-level means the same in every long-running command
+        module = importlib.import_module(pfleet_cli.COMMANDS[name][0])
+        with pytest.raises(SystemExit) as e:
+            module.main(["--help"])
+        assert e.value.code == 0
+        assert "--log-level" in capsys.readouterr().out, name
+
+
+def test_renamed_flags_keep_the_old_spelling_with_a_warning(capsys):
+    from agent.preflight import build_parser as preflight
+    from basestation.dropout import parse_args as dropout
+    from sim.vehicle_sim import build_parser as vehicle_sim
+
+    a = preflight().parse_args(["--config", "x.toml", "--listen", "2"])
+    assert a.listen_for == 2.0
+    assert "--listen is deprecated, use --listen-for" in capsys.readouterr().err
+    assert preflight().parse_args(["--config", "x.toml"]).listen_for == 3.0
+    a = vehicle_sim().parse_args(["--mavlink", "udpin:127.0.0.1:1", "--lat", "1", "--lon", "2",
+                                  "--mode", "GUIDED"])
+    assert a.start_mode == "GUIDED"
+    assert "--mode is deprecated, use --start-mode" in capsys.readouterr().err
+    assert dropout(["--for", "3", "--agents", "a1,a2"]).ids == "a1,a2"
+    assert "--agents is deprecated, use --ids" in capsys.readouterr().err
+    # `pfleet dropout --agents 2` used to address an agent named "2": now a clear error
+    with pytest.raises(SystemExit) as e:
+        dropout(["--for", "3", "--agents", "2"])
+    assert e.value.code == 2 and "--ids takes agent ids" in capsys.readouterr().err
+
+
+def test_bad_input_exits_2_and_ctrl_c_130(tmp_path, capsys, monkeypatch):
+    assert pfleet_cli.main(["replay", str(tmp_path / "nothing"), "--out", str(tmp_path)]) == 2
+    assert "pfleet replay:" in capsys.readouterr().err
+    assert pfleet_cli.main(["evaluate", str(tmp_path), "--out", str(tmp_path)]) == 2
+    assert pfleet_cli.main(["generate", "--mission", str(tmp_path / "no.toml"), "--duration",
+                            "1", "--run-dir", str(tmp_path)]) == 2
+    capsys.readouterr()
+
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    import sim.replay
+
+    monkeypatch.setattr(sim.replay, "main", interrupted)
+    assert pfleet_cli.main(["replay", "x"]) == 130
+    assert "pfleet replay: interrupted" in capsys.readouterr().err

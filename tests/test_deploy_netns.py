@@ -54,8 +54,8 @@ REFERENCE = {"base": "192.168.50.10", "a1": "192.168.50.11", "a2": "192.168.50.1
              "t": "192.168.50.13"}
 AGENTS = ("a1", "a2")
 FILTER = "pf-spread"
-NUM_PARTICLES = 2000  # the shipped configs, unchanged
-DROP_START, DROP_LEN = 12.0, 6.0  # mission clock (s from the base station's start)
+NUM_PARTICLES = 2000  # the shipped mission's, unchanged
+DROP_START, DROP_LEN = 12.0, 6.0  # mission clock (s from every vehicle's mission ack)
 TEARDOWN_AT = 24.0  # mission clock
 AFTER_S = 10.0  # how long the fleet runs without the base station
 TRACK_M = 8.0  # "on the target": the area is 120 m x 80 m; the fix is good to ~1-3 m
@@ -71,6 +71,7 @@ def _zenoh_config(lab: NetnsLab) -> str:
 
 def _mission() -> str:
     text = (DEPLOY / "config" / "mission.toml").read_text()
+    text = text.replace("num_particles = 2000", f"num_particles = {NUM_PARTICLES}")
     return text[: text.index("[[dropout]]")] + (
         f"\n[[dropout]]\nstart = {DROP_START}\nduration = {DROP_LEN}\n"
         'links = ["*"]\nmodel = "dropout"\n')
@@ -130,7 +131,8 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
             (tmp_path / "zenoh.json5").write_text(_zenoh_config(lab))
             (tmp_path / "mission.toml").write_text(mission_text)
             for vid in ("t", *AGENTS):
-                (tmp_path / f"{vid}.toml").write_text(deploy_vehicle_config(vid, NUM_PARTICLES))
+                (tmp_path / f"{vid}.toml").write_text(deploy_vehicle_config(
+                    vid, NUM_PARTICLES, cache=tmp_path / "cache" / f"{vid}.mission"))
                 v = mission.vehicle(vid)
                 lat, lon = (float(x) for x in frame.to_latlon(*v.start))
                 procs.start(f"sim-{vid}", vid, [
@@ -145,20 +147,26 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
                 assert all(procs.alive().values()), procs.alive()
                 time.sleep(0.2)
             time.sleep(2.0)
-            t_base = time.time()
             procs.start("base", "base", ["base", "--mission", str(tmp_path / "mission.toml"),
                                          "--zenoh-config", str(tmp_path / "zenoh.json5"),
                                          "--view", "none", "--run-dir", str(run_dir / "base")])
+            # the vehicles hold only themselves: the mission (and its clock) starts once
+            # every one of them accepted what the base station sent (cached on disk)
+            deadline = time.monotonic() + 30
+            while not all((tmp_path / "cache" / f"{v}.mission").exists() for v in HOSTS[1:]):
+                assert time.monotonic() < deadline, {n: procs.log(n) for n in ("a1", "base")}
+                time.sleep(0.1)
+            t_clock = time.time()
             time.sleep(3.0)
             # preflight on a1's host, next to the running fleet (its autopilot port is
             # the agent's, so only the mesh, clock and disk checks)
             pre = subprocess.run(lab.command("a1", [
                 sys.executable, "-m", "pfleet_cli", "preflight", "--config",
                 str(tmp_path / "a1.toml"), "--json", "--skip", "heartbeat", "--skip", "gps",
-                "--listen", "2", "--expect", "a2,t,base", "--run-dir", str(run_dir)]),
+                "--listen-for", "2", "--expect", "a2,t,base", "--run-dir", str(run_dir)]),
                 capture_output=True, text=True, timeout=60, cwd=tmp_path,
                 env={**os.environ, "PYTHONPATH": str(ROOT)})
-            time.sleep(max(0.0, t_base + TEARDOWN_AT - time.time()))
+            time.sleep(max(0.0, t_clock + TEARDOWN_AT - time.time()))
             assert all(procs.alive().values()), {n: procs.log(n) for n, a in
                                                  procs.alive().items() if not a}
             t_down = time.time()
@@ -198,7 +206,7 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
                 and r.message.action == "apply"]
         assert cmds, f"{vid} got no link command from the base station"
         t_cmd = cmds[0].log_time_ns / 1e9
-        assert t_base + DROP_START - 1 <= t_cmd <= t_base + DROP_START + 3, (t_cmd - t_base)
+        assert t_clock + DROP_START - 1 <= t_cmd <= t_clock + DROP_START + 3, (t_cmd - t_clock)
         acks = [r for r in base if r.topic == f"pfleet/{vid}/ack" and r.message is not None
                 and r.message.command_id == cmds[0].message.command_id]
         assert acks and acks[0].message.ok, f"{vid}'s ack of the dropout not heard by the base"
@@ -207,8 +215,7 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
         t0, before0 = _counter_at(h, t_cmd - 4.0, name, before=True)
         t1, before1 = _counter_at(h, t_cmd, name, before=True)
         assert before1 > before0, f"{vid}: no consensus received before the dropout"
-        # the window as the agent got it: the base's mission clock starts when its
-        # process is up, and the command carries the time left (<= DROP_LEN)
+        # the window as the agent got it: the command carries the time left (<= DROP_LEN)
         length = cmds[0].message.spec["duration"]
         assert DROP_LEN - 2.0 <= length <= DROP_LEN, length
         end = t_cmd + length
@@ -224,7 +231,7 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
 
     # 2. + 5. tracking with the base station, and gossip + tracking after it is gone
     for vid in AGENTS:
-        err = _errors(logs[vid], vid, t_base + 4.0, t_base + DROP_START)
+        err = _errors(logs[vid], vid, t_clock + 4.0, t_clock + DROP_START)
         assert len(err) > 20 and statistics.median(err) < TRACK_M, (vid, err[-10:])
         err_after = _errors(logs[vid], vid, t_down + 3.0, t_end)
         assert len(err_after) > 20 and statistics.median(err_after) < TRACK_M, (

@@ -44,14 +44,14 @@ def test_plans_repeat_to_fill_the_duration():
 
 
 def test_too_many_agents_is_an_error(capsys):
-    assert main(["--mission", "1", "--duration", "5", "--agents", "3", "--out", "/tmp/x"]) == 1
+    assert main(["--mission", "1", "--duration", "5", "--agents", "3", "--run-dir", "/tmp/x"]) == 2
     assert "agents" in capsys.readouterr().err
 
 
 def test_generated_run_has_the_recorded_topics(tmp_path):
     out = tmp_path / "run"
     assert main(["--mission", "1", "--duration", "6", "--seed", "2", "--particles", "200",
-                 "--out", str(out)]) == 0
+                 "--run-dir", str(out)]) == 0
     assert (out / "mission.toml").read_text() == missions.path(1).read_text()
     info = scan_log(out / "a1.mcap")
     assert info.complete
@@ -71,13 +71,13 @@ def test_generated_run_has_the_recorded_topics(tmp_path):
 
 def test_inputs_only_skips_the_filters(tmp_path):
     out = tmp_path / "run"
-    assert main(["--mission", "2", "--duration", "3", "--inputs-only", "--out", str(out)]) == 0
+    assert main(["--mission", "2", "--duration", "3", "--inputs-only", "--run-dir", str(out)]) == 0
     topics = scan_log(out / "a2.mcap").topics
     assert not any("/filter/" in k for k in topics)
     assert topics["pfleet/a2/bearing"] == 31
 
 
-def test_tiles_carry_their_own_filters_grid(tmp_path):
+def test_tiles_carry_their_own_filters_grid(tmp_path, capsys):
     """Two Bayes filters with different tiles: each one's TileMessages describe its grid."""
     text = missions.path(1).read_text().replace(
         'name = "bayes"\nkind = "bayes"\nparams = { tile_side = 1.0 }',
@@ -87,8 +87,12 @@ def test_tiles_carry_their_own_filters_grid(tmp_path):
     mf = tmp_path / "m.toml"
     mf.write_text(text)
     out = tmp_path / "run"
+    # (the old spellings --mission-file and --out still work, with a warning)
     assert main(["--mission-file", str(mf), "--duration", "2", "--particles", "100",
                  "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "--mission-file is deprecated, use --mission" in err
+    assert "--out is deprecated, use --run-dir" in err
     sides = {}
     for r in read_log(out / "a1.mcap"):
         if isinstance(r.message, TileMessage):

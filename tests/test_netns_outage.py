@@ -120,7 +120,7 @@ def _zenoh_config(run: Run, host: str, ca: Path | None) -> str:
 
 def _start(run: Run, procs: Procs, ca: Path | None) -> None:
     from agent.geo import LocalFrame
-    from basestation.mission import load as load_mission
+    from agent.mission import load as load_mission
 
     mission = load_mission(DEPLOY / "config" / "mission.toml")
     frame = LocalFrame(*mission.datum)
@@ -128,7 +128,9 @@ def _start(run: Run, procs: Procs, ca: Path | None) -> None:
         host_dir = run.dir / vid
         host_dir.mkdir(parents=True)
         (host_dir / "zenoh.json5").write_text(_zenoh_config(run, vid, ca))
-        (host_dir / f"{vid}.toml").write_text(deploy_vehicle_config(vid, NUM_PARTICLES))
+        # no base station here: each vehicle runs the mission it cached (accepted before)
+        (host_dir / f"{vid}.toml").write_text(deploy_vehicle_config(
+            vid, NUM_PARTICLES, cache=host_dir / f"{vid}.mission", seed_mission=True))
         v = mission.vehicle(vid)
         lat, lon = (float(x) for x in frame.to_latlon(*v.start))
         procs.start(f"{run.variant}-sim-{vid}", vid, [

@@ -12,6 +12,7 @@ import math
 import signal
 import sys
 
+from agent.clitools import deprecated_alias
 from agent.geo import LocalFrame
 from agent.mavlink.common import SigningKeyError, load_signing_key, open_connection
 from sim.usv import Autopilot, Mode, UsvParams
@@ -48,8 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--lat", type=float, required=True, help="start latitude, deg (also home)")
     g.add_argument("--lon", type=float, required=True, help="start longitude, deg")
     g.add_argument("--heading", type=float, default=0.0, help="start heading, deg from north")
-    g.add_argument("--mode", choices=[m.name for m in Mode if m != Mode.AUTO], default="HOLD",
-                   help="start mode")
+    modes = [m.name for m in Mode if m != Mode.AUTO]
+    g.add_argument("--start-mode", dest="start_mode", choices=modes, default="HOLD",
+                   help="the autopilot's mode at start")
+    deprecated_alias(g, "--mode", "--start-mode", "start_mode", choices=modes)
     g.add_argument("--armed", action="store_true", help="start armed")
     g = ap.add_argument_group("kinematics (sim/usv.py UsvParams)")
     g.add_argument("--max-speed", type=float, default=_D.max_speed,
@@ -120,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, SigningKeyError) as exc:
         parser.error(str(exc))
     autopilot = Autopilot(params, frame, 0.0, 0.0, math.radians(a.heading))
-    autopilot.set_mode(Mode[a.mode])
+    autopilot.set_mode(Mode[a.start_mode])
     autopilot.arm(a.armed)
     try:
         conn = open_connection(a.mavlink, a.sysid, a.compid, signing_key=key)

@@ -26,7 +26,9 @@ validated at once (:func:`agent.applied.accept`; a refusal names the key at faul
 and applied at the next step boundary: the filters and the simulated sensor are
 rebuilt from it (same seeds), their consensus and gossip clocks restart at that step,
 link-emulation rules in force stay. The same mission (id and version) again changes
-nothing. A target's core applies it at once (it has no steps).
+nothing; a new id or version of the same document (a restarted base station) is
+adopted as a label only: the filters keep running. A target's core applies it at once
+(it has no steps).
 
 Inputs only buffer; every estimator update happens in :meth:`AgentCore.step`, so the
 *order of calls* (which the shell records with their times) fully determines the
@@ -75,6 +77,7 @@ applied mission (the shell reads its datum and rates).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import zlib
 from collections.abc import Callable, Iterable, Mapping
@@ -259,6 +262,15 @@ class AgentCore:
             ap = accept(self.cfg, mission_id, version, document)
         except MissionRefused as e:
             return MissionVerdict(False, f"mission {mission_id} v{version} refused: {e}")
+        cur = self.accepted
+        if cur is not None and ap.mission == cur.mission:  # e.g. a restarted base station
+            relabel = dataclasses.replace(cur, mission_id=mission_id, version=int(version))
+            if self._pending is not None:
+                self._pending = relabel
+            else:
+                self.applied = relabel
+            return MissionVerdict(True, f"mission {mission_id} v{version} running (the same "
+                                        f"as v{cur.version}: filters kept)", True)
         if self.cfg.is_agent:
             self._pending = ap
             when = "at the next step"

@@ -91,6 +91,20 @@ def test_live_switch_rebuilds_filters_at_a_step_boundary_and_is_deterministic() 
     assert (est.M, est.r_max, est._p.shape) == (300, 0.5, (300, 2))
 
 
+def test_same_document_under_a_new_version_keeps_the_filters() -> None:
+    """A restarted base station sends the same mission as a new version: relabelled only."""
+    core = AgentCore(vehicle("a1"))
+    core.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
+    core.on_mission(0.0, "m", 1, mission_doc())
+    _drive(core, 0.0, 5)
+    est = core.estimator("pf")
+    v = core.on_mission(0.5, "m", 9, mission_doc())
+    assert v.ok and v.new and "filters kept" in v.detail
+    out = core.step(0.6)
+    assert out.mission is None and core.estimator("pf") is est and core.applied.version == 9
+    assert out.index == 5  # no restart of anything
+
+
 def test_target_applies_at_once_and_old_form_keys_are_listed_as_deprecated() -> None:
     core = AgentCore(vehicle("t"))
     assert core.on_mission(0.0, "m", 1, mission_doc()).new

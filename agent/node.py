@@ -6,9 +6,9 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
 
 * drains the inbox: peer states / ground truth / gossip / link commands are fed to the
   core (:func:`agent.feed.feed`) and recorded with the time passed to the core; vehicle
-  commands go to the worker; missions are handed to the core (:mod:`agent.applied`
-  validates them), acknowledged with its verdict and, when new, cached on disk
-  (:mod:`agent.mission_cache`; the cached one is handed over at start); bad payloads are counted,
+  commands go to the worker; missions go through :class:`agent.mission_intake.
+  MissionIntake` (recorded, handed to the core, acknowledged with its verdict, cached;
+  the cached one is handed over at start); bad payloads are counted,
   logged (rate-limited) and recorded (rate-limited) under ``local/{id}/reject``;
 * every ``1 / step_rate_hz``: own state from the autopilot -> core, ``core.step(t)``,
   then publishes and records bearings, estimates and due gossip; a step that starts
@@ -43,8 +43,6 @@ from agent.doa_shell import RealSensor
 from agent.feed import (
     LOCAL_BEARING,
     LOCAL_DROP,
-    LOCAL_MISSION,
-    LOCAL_MISSION_APPLIED,
     LOCAL_OWN_STATE,
     LOCAL_REJECT,
     LOCAL_STEP,
@@ -53,7 +51,7 @@ from agent.feed import (
     local_topic,
 )
 from agent.geo import LocalFrame
-from agent.mission_cache import load_cached, store
+from agent.mission_intake import MissionIntake
 from agent.publish import step_messages
 from protocol.codec import encode
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
@@ -156,6 +154,7 @@ class AgentNode:
         self.frame: LocalFrame | None = None  # the applied mission's datum
         self.core = AgentCore(cfg)
         self.counters = Counters()
+        self.missions = MissionIntake(self.core, self._record, self._ack, self.counters.inc)
         self.inbox = Inbox(maxlen=10_000, keep_rejected=True)
         self.overruns = 0
         self._reject_log = RateLimiter(_REJECT_LOG_S)
@@ -234,7 +233,8 @@ class AgentNode:
         if isinstance(msg, Mission):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self.counters.inc("commands.mission")
-            self._mission(msg, t_ns)
+            if self.missions.offer(msg, t_ns).new and not self.cfg.is_agent:
+                self._use_frame()
             return
         if isinstance(msg, LinkCommand):
             self._link_command(item, msg, t_ns)
@@ -252,24 +252,6 @@ class AgentNode:
                 self._record(local_topic(self.id, LOCAL_DROP), {
                     "sender": fed.sender, "filter": fed.filter, "reason": fed.verdict.reason,
                     "kind": kind}, t_ns)
-
-    def _mission(self, msg: Mission, t_ns: int, cached: bool = False) -> None:
-        """Hand a mission to the core (recorded as its input), ack it, cache a new one."""
-        self._record(local_topic(self.id, LOCAL_MISSION), msg, t_ns)
-        v = self.core.on_mission(t_ns / 1e9, msg.mission_id, msg.version, msg.document)
-        if not v.ok:
-            self.counters.inc("commands.mission_refused")
-            log.warning("%s", v.detail)
-        if not cached:
-            self._ack(msg.mission_id, v.ok, v.detail, t_ns)
-        if v.new and not cached:
-            try:
-                store(self.cfg.mission_cache_path, msg)
-            except OSError as e:
-                self.counters.inc("errors.mission_cache")
-                log.warning("cannot cache the mission in %s: %s", self.cfg.mission_cache_path, e)
-        if v.new and not self.cfg.is_agent:
-            self._use_frame()
 
     def _use_frame(self) -> None:
         """The applied mission's datum becomes the frame of the vehicle link and commands."""
@@ -344,9 +326,7 @@ class AgentNode:
             self._poll_sensor(t_ns, link_ok=own is not None and not own.stale)
         self._record(local_topic(self.id, LOCAL_STEP), {"t_ns": t_ns}, t_ns)
         out = self.core.step(t)
-        if out.mission is not None:
-            self._record(local_topic(self.id, LOCAL_MISSION_APPLIED), {
-                "mission_id": out.mission[0], "version": out.mission[1], "t_ns": t_ns}, t_ns)
+        if self.missions.applied(out, t_ns):
             self._use_frame()
         if not out.ready:
             self.counters.inc("steps.not_ready")
@@ -434,11 +414,8 @@ class AgentNode:
         stack.callback(self._vehicle.close)
         self._runner = CommandRunner(self._vehicle, self.frame)
         stack.callback(self._runner.close)
-        cached, why = load_cached(cfg.mission_cache_path)
-        if why is not None:
-            log.warning("mission cache ignored: %s", why)
-        if cached is not None:
-            self._mission(cached, time.time_ns(), cached=True)
+        self.missions.start(time.time_ns())
+        self._use_frame()  # a target's cached mission applies at once
         if cfg.is_agent and cfg.sensor.kind in ("driver", "krakensdr", "net"):
             # the pose history is sized for the default 10 Hz step (a mission may differ)
             self._sensor = RealSensor(cfg.sensor)

@@ -114,3 +114,47 @@ def test_target_applies_at_once_and_old_form_keys_are_listed_as_deprecated() -> 
     assert cfg.prefix == "pfleet"
     assert [n.split(":")[0] for n in cfg.deprecations] == [
         "step_rate_hz", "datum", "filters", "fleet.prefix"]
+
+
+def test_intake_records_acks_and_caches_and_a_restart_goes_on_from_the_cache(tmp_path) -> None:
+    """The shell's side (agent/mission_intake.py) with a real cache file."""
+    from agent.mission_cache import load_cached
+    from agent.mission_intake import MissionIntake
+    from protocol.messages import Mission
+
+    cfg = vehicle("a1", mission_cache=str(tmp_path / "a1.mission"))
+    records, acks, counts = [], [], []
+
+    def intake() -> MissionIntake:
+        return MissionIntake(AgentCore(cfg), lambda *r: records.append(r),
+                             lambda *a: acks.append(a), counts.append)
+
+    first = intake()
+    first.start(1)  # nothing cached yet
+    assert records == [] and first.core.accepted is None
+    bad = mission_doc()
+    bad["agents"]["filters"][0]["params"]["r_maxx"] = 1.0
+    assert not first.offer(Mission("m", 1, bad), 2).ok
+    assert acks[-1][:2] == ("m", False) and "r_maxx" in acks[-1][2]
+    assert counts == ["commands.mission_refused"] and load_cached(cfg.mission_cache_path) == (
+        None, None)
+    assert first.offer(Mission("m", 2, mission_doc()), 3).new
+    assert acks[-1] == ("m", True, "mission m v2 applied at the next step", 3)
+    assert [r[0] for r in records] == ["local/a1/mission"] * 2
+    cached, why = load_cached(cfg.mission_cache_path)
+    assert why is None and cached == Mission("m", 2, mission_doc())
+    # a restart without the base station: the cached mission, recorded, not acked
+    n_acks = len(acks)
+    again = intake()
+    again.start(10)
+    assert again.core.accepted is not None and again.core.accepted.version == 2
+    assert len(acks) == n_acks and records[-1] == ("local/a1/mission", cached, 10)
+    again.core.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
+    out = again.core.step(0.1)
+    assert out.ready and again.applied(out, 11)
+    assert records[-1] == ("local/a1/mission_applied",
+                           {"mission_id": "m", "version": 2, "t_ns": 11}, 11)
+    # a corrupt cache is reported and ignored
+    cfg.mission_cache_path.write_bytes(b"\x93garbage")
+    assert load_cached(cfg.mission_cache_path)[0] is None
+    assert "not a mission" in load_cached(cfg.mission_cache_path)[1]

@@ -220,6 +220,10 @@ def fleet(tmp_path_factory) -> Iterator[tuple[Fleet, Probe]]:
                 "multicast_scouting": False}
         with Mesh(spec, Keys("pfleet")) as mesh:
             probe = Probe(mesh)
+            # a2 has no mission yet: it publishes health (no mission, no filters) and waits
+            waiting = probe.next_health("a2", 20.0)
+            assert waiting.mission == {} and waiting.filters == {}
+            assert waiting.counters.get("steps", 0) == 0
             ack = probe.mission("a2", _mission(1), 20.0)
             assert ack.ok and ack.detail == "mission live v1 applied at the next step", ack
             probe.wait(lambda: all((a, "pf") in probe.estimates for a in ("a1", "a2")), 20.0,

@@ -12,7 +12,7 @@ import math
 import signal
 import sys
 
-from agent.clitools import deprecated_alias
+from agent.clitools import EXIT_INTERRUPTED, deprecated_alias
 from agent.geo import LocalFrame
 from agent.mavlink.common import SigningKeyError, load_signing_key, open_connection
 from sim.usv import Autopilot, Mode, UsvParams
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         server.run(a.duration)
     except KeyboardInterrupt:
-        pass
+        return EXIT_INTERRUPTED
     finally:
         conn.close()
     return 0

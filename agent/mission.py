@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from agent.estimators.api import FILTER_KINDS, Area
+from agent.estimators.factory import COMMON_DEFAULTS, PF_DEFAULTS
 from agent.geo import LocalFrame
 from protocol.limits import MAX_WAYPOINTS
 from protocol.linkspec import LinkSpec, LinkSpecError, parse_link_spec
@@ -42,9 +43,10 @@ MAX_AGENTS = 16  # pfleet loopback runs up to 16 on one 2-core machine (docs/per
 #: ``[agents]`` keys besides ``filters`` (one name per setting; see docs/missions.md).
 AGENT_KEYS = ("step_hz", "gossip_hz", "subset_size", "sigma_deg", "bearing_hz", "state_hz",
               "health_hz", "starved_after_s")
-#: Stated once, in the estimator factory: bearing noise and particle count defaults.
-DEFAULT_SIGMA_DEG = 2.0
-DEFAULT_PARTICLES = 2000
+#: Stated once, in the estimator factory: bearing noise, particle count, subset size.
+DEFAULT_SIGMA_DEG = float(COMMON_DEFAULTS["sigma_deg"])
+DEFAULT_PARTICLES = int(PF_DEFAULTS["M"])
+DEFAULT_SUBSET = int(PF_DEFAULTS["M_j"])
 
 Point = tuple[float, float]
 
@@ -118,7 +120,7 @@ class AgentParams:
     filters: tuple[FilterSpec, ...]
     step_hz: float = 10.0
     gossip_hz: float = 2.0
-    subset_size: int = 100
+    subset_size: int = DEFAULT_SUBSET
     sigma_deg: float = DEFAULT_SIGMA_DEG  # DoA bearing noise std (simulated sensor, filters)
     bearing_hz: float = 10.0
     state_hz: float = 5.0
@@ -510,7 +512,7 @@ def _step(s: _At, frame: LocalFrame, *, last: bool) -> PlanStep:
     return PlanStep(kind, pts, (), radius=radius, duration=duration, accept_radius=acc)
 
 
-def _agent_params(t: _At, step_default: float = 10.0) -> AgentParams:
+def _agent_params(t: _At) -> AgentParams:
     t.unknown(set(AGENT_KEYS) | {"filters"})
     step_hz = _opt_num(t, "step_hz", 10.0, lo=0.1, hi=100.0)
     sub_t = t.get("subset_size")
@@ -518,7 +520,7 @@ def _agent_params(t: _At, step_default: float = 10.0) -> AgentParams:
         filters=(),
         step_hz=step_hz,
         gossip_hz=_opt_num(t, "gossip_hz", 2.0, lo=0.01, hi=50.0),
-        subset_size=sub_t.integer(lo=1, hi=100_000) if sub_t is not None else 100,
+        subset_size=sub_t.integer(lo=1, hi=100_000) if sub_t is not None else DEFAULT_SUBSET,
         sigma_deg=_opt_num(t, "sigma_deg", DEFAULT_SIGMA_DEG, lo=0.0, hi=90.0, lo_open=True),
         bearing_hz=_opt_num(t, "bearing_hz", step_hz, lo=0.1, hi=100.0),
         state_hz=_opt_num(t, "state_hz", 5.0, lo=0.1, hi=100.0),

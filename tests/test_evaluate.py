@@ -110,4 +110,4 @@ def test_evaluate_cli_writes_valid_report_results_and_figures(mission1, tmp_path
 
 
 def test_evaluate_rejects_a_non_run(tmp_path):
-    assert main([str(tmp_path), "--out", str(tmp_path / "o")]) == 1
+    assert main([str(tmp_path), "--out", str(tmp_path / "o")]) == 2  # bad input

@@ -117,4 +117,4 @@ def test_cli_writes_outputs_and_reports_speed(run_dir, tmp_path, capsys):
     assert z["a1/pf/dropout"][150:200].all()
     assert "real time per agent and filter" in capsys.readouterr().out
     assert main([str(run_dir), "--dropout", "5", "--out", str(out)]) == 2
-    assert main([str(run_dir), "--filters", "nope", "--out", str(out)]) == 1
+    assert main([str(run_dir), "--filters", "nope", "--out", str(out)]) == 2  # bad input

@@ -348,6 +348,22 @@ def _prefix(top: _Table, notes: list[str]) -> str:
     return prefix
 
 
+def core_document(cfg: AgentConfig) -> dict[str, Any]:
+    """The part of ``cfg`` the core runs with, as a config document (plain types).
+
+    The agent records it at start (``local/{id}/config``) so that its log can be
+    replayed without the file: ``parse_config({**doc, "mavlink": {...}})`` gives a
+    config whose core behaves the same.
+    """
+    s = cfg.sensor
+    sensor: dict[str, Any] = {"kind": s.kind, "bias_deg": s.bias_deg, "relative": s.relative,
+                              "max_truth_age_s": s.max_truth_age_s}
+    if s.seed is not None:
+        sensor["seed"] = s.seed
+    return {"seed": cfg.seed, "vehicle": {"id": cfg.vehicle.id, "role": cfg.vehicle.role},
+            "mesh": {"prefix": cfg.prefix}, "sensor": sensor}
+
+
 def load_config(path: Path | str) -> AgentConfig:
     """Read and validate a TOML config file (raises ConfigError, naming file and key)."""
     p = Path(path)

@@ -37,7 +37,7 @@ import numpy as np
 
 from agent.applied import describe
 from agent.commands import CommandRunner
-from agent.config import AgentConfig
+from agent.config import AgentConfig, core_document
 from agent.core import AgentCore, StepOutput
 from agent.doa_shell import RealSensor
 from agent.feed import (
@@ -70,7 +70,7 @@ from protocol.messages import (
     VehicleState,
 )
 from protocol.peers import PeerWatch
-from protocol.topics import LOCAL_LIVELINESS
+from protocol.topics import LOCAL_CONFIG, LOCAL_LIVELINESS
 
 log = logging.getLogger("pfleet.agent")
 
@@ -408,6 +408,7 @@ class AgentNode:
         meta = {"vehicle": self.id, "role": self.role, "seed": str(cfg.seed),
                 "prefix": cfg.prefix, "config": repr(cfg)[:4000]}
         self._log = stack.enter_context(LogWriter(run_dir / f"{self.id}.mcap", metadata=meta))
+        self._record(local_topic(self.id, LOCAL_CONFIG), core_document(cfg), time.time_ns())
         self._mesh = stack.enter_context(Mesh(zenoh_spec(cfg), self.keys))
         self._vehicle = vehicle_link(cfg, self.frame)
         self._vehicle.start(wait=False)

@@ -33,6 +33,7 @@ from agent.feed import (
 from agent.linkemu import LinkSpec
 from protocol.keys import Keys
 from protocol.log import LogRecord, read_log
+from protocol.topics import LOCAL_CONFIG
 
 _LOCAL_INPUTS = (LOCAL_OWN_STATE, LOCAL_BEARING, LOCAL_DROPOUT, LOCAL_MISSION, LOCAL_STEP)
 _MESH_INPUTS = ("state", "particles", "tiles", "cmd/link")
@@ -82,3 +83,17 @@ def replay(
                 yield out
         elif rec.message is not None:
             feed(core, keys, rec.topic, rec.message, t)
+
+
+def recorded_config(path: str | os.PathLike) -> AgentConfig | None:
+    """The vehicle config a log's core ran with (its ``local/{id}/config`` record), or
+    None for logs without one (older runs, ``pfleet generate``)."""
+    from agent.config import parse_config
+
+    for rec in read_log(path):
+        parts = rec.topic.split("/")
+        if len(parts) == 3 and parts[0] == "local" and parts[2] == LOCAL_CONFIG:
+            if isinstance(rec.data, dict):
+                return parse_config({**rec.data, "mavlink": {"endpoint": "replay"}})
+            return None
+    return None

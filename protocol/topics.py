@@ -19,6 +19,8 @@ name                direction    payload
 ``liveliness``      output       ``{"key", "alive"}``
 ``peer``            output       a real outage seen by ``protocol/peers.py`` (its names)
 ``transport``       output       a Zenoh session opened / closed (``protocol/peers.py``)
+``config``          (replay)     what the core runs with of the vehicle config, at start
+                                 (``agent.config.core_document``)
 ==================  ===========  =====================================================
 
 The base station's own: ``local/liveliness``, ``local/rejected``, ``local/base`` (and
@@ -37,6 +39,7 @@ LOCAL_DROP = "drop"
 LOCAL_REJECT = "reject"
 LOCAL_MISSION_APPLIED = "mission_applied"
 LOCAL_LIVELINESS = "liveliness"
+LOCAL_CONFIG = "config"
 #: The base station's local topics.
 BASE_LIVELINESS = "local/liveliness"
 BASE_REJECTED = "local/rejected"

@@ -533,6 +533,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the cores (default 0)")
     p.add_argument("--particles", type=int, help="override the particle count")
     p.add_argument("--duration", type=float, help="replay only the first SECONDS")
+    p.add_argument("--as-recorded", action="store_true",
+                   help="instead: replay every agent's own log through its core as it ran "
+                        "(recorded config, missions, inputs) and report whether the "
+                        "estimates are the recorded ones bit for bit (sim/asrecorded.py)")
     p.add_argument("--out", required=True, help="output directory")
     add_log_level(p, "WARNING")
     return p
@@ -547,7 +551,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.dropout is not None and args.dropout_schedule:
         print("pfleet replay: --dropout/--every or --dropout-schedule, not both",
               file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    if args.as_recorded:
+        return _as_recorded(args)
     try:
         inputs = load_run(args.run_dir)
         filters = select_filters(inputs.mission, args.filters)
@@ -568,6 +574,28 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(res.filters)} filters in {res.wall_s:.1f} s: "
           f"{res.speed_factor():.0f}x real time per agent and filter -> {args.out}")
     return 0
+
+
+def _as_recorded(args: argparse.Namespace) -> int:
+    from sim.asrecorded import run
+
+    if args.dropout is not None or args.dropout_schedule or args.filters or args.particles \
+            or args.duration is not None:
+        print("pfleet replay: --as-recorded replays the run as it ran (no dropout, filter, "
+              "particle or duration options)", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        s = run(args.run_dir, args.out)
+    except (OSError, ValueError) as e:
+        print(f"pfleet replay: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    for agent, a in s["agents"].items():
+        for f, v in a["filters"].items():
+            verdict = "identical" if v["identical"] else "DIFFERENT"
+            print(f"{agent} {f}: {v['replayed']} estimates replayed, {v['recorded']} "
+                  f"recorded: {verdict}")
+    print(f"as recorded: {'bit for bit' if s['identical'] else 'NOT identical'} -> {args.out}")
+    return 0 if s["identical"] else 1
 
 
 __all__ = ["RunInputs", "AgentInputs", "ReplayResult", "load_run", "replay", "main"]

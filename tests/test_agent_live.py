@@ -22,10 +22,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.config import load_config
+from agent.config import core_document, load_config
 from agent.geo import LocalFrame
 from agent.mission_cache import load_cached, store
-from agent.replaylog import replay
+from agent.replaylog import recorded_config, replay
 from protocol.codec import to_wire
 from protocol.inbox import Inbox
 from protocol.keys import Keys
@@ -434,6 +434,9 @@ def test_sigterm_exits_within_2s_and_the_log_replays_bit_for_bit(fleet):
     path = f.run_dir / "a1.mcap"
     assert scan_log(path).complete
     cfg = load_config(f.configs["a1"])
+    # the log holds what its core ran with: replayable without the config file
+    rec_cfg = recorded_config(path)
+    assert rec_cfg is not None and core_document(rec_cfg) == core_document(cfg)
     recorded = {
         flt: [r.message for r in read_log(path, topics=[f"pfleet/a1/filter/{flt}/estimate"])]
         for flt in FILTERS

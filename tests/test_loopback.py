@@ -26,7 +26,6 @@ from agent.config import load_config
 from agent.layout import with_agents
 from agent.mission import MissionError
 from agent.mission import load as load_mission
-from agent.replaylog import replay as replay_log
 from protocol import Estimate, LinkCommand, VehicleState
 from protocol.log import read_log, scan_log
 from sim.loopback import agent_config, parse_schedule, plan, toml_text
@@ -221,13 +220,16 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
     health = [r.message for r in read_log(run / "base.mcap", topics=["pfleet/a1/health"])]
     assert health and health[-1].mission["name"] == "mission1"
     assert health[-1].filters["pf"]["num_particles"] == 2000
-    # One agent's live loopback log replays through its core bit for bit (agent/replaylog)
-    cfg = load_config(run / "config" / "a1.toml")
-    outs = [o for o in replay_log(run / "a1.mcap", cfg) if o.ready]
-    live = [r.message for r in read_log(run / "a1.mcap", topics=["pfleet/a1/filter/pf/estimate"])]
-    pf = [o.filters[[f.name for f in o.filters].index("pf")].estimate.mean for o in outs]
-    assert len(live) == len(pf) > 300
-    assert all(np.array_equal(e.mean, m) for e, m in zip(live, pf, strict=True))
+    # `pfleet replay --as-recorded`: every agent's live log through its core again, from
+    # what the log holds (config, mission, inputs): the estimates, bit for bit
+    from sim.replay import main as replay_main
+
+    assert replay_main([str(run), "--as-recorded", "--out", str(tmp_path / "asrec")]) == 0
+    doc = json.loads((tmp_path / "asrec" / "as_recorded.json").read_text())
+    assert doc["identical"] and set(doc["agents"]) == {"a1", "a2"}
+    for a in doc["agents"].values():
+        assert set(a["filters"]) == {"pf", "pf-spread", "bayes"}
+        assert all(f["replayed"] == f["recorded"] > 300 for f in a["filters"].values())
 
     # Replaying the recorded loopback run twice with the same seed (and an injected
     # dropout) gives identical estimates: replay is deterministic on live recordings.

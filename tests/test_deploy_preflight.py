@@ -114,10 +114,13 @@ def _free_port(kind: int) -> int:
 
 
 def _config(tmp: Path, mport: int, zlisten: int, zpeer: int) -> Path:
-    """deploy/config/a1.toml with loopback MAVLink and Zenoh endpoints, run dir in tmp."""
+    """deploy/config/a1.toml with loopback MAVLink and Zenoh endpoints, run dir and
+    mission cache in tmp."""
     text = (ROOT / "deploy" / "config" / "a1.toml").read_text()
     text = re.sub(r'^endpoint = .*$', f'endpoint = "udpin:127.0.0.1:{mport}"', text, flags=re.M)
     text = re.sub(r'^run_dir = .*$', f'run_dir = "{tmp / "runs"}"', text, flags=re.M)
+    text = re.sub(r'^mission_cache = .*$', f'mission_cache = "{tmp / "a1.mission"}"', text,
+                  flags=re.M)  # never the host's /var/lib/pfleet
     text = text.replace('config_file = "zenoh.json5"',
                         f'listen = ["tcp/127.0.0.1:{zlisten}"]\n'
                         f'connect = ["tcp/127.0.0.1:{zpeer}"]\nmulticast_scouting = false')

@@ -6,13 +6,17 @@ import numpy as np
 import pytest
 
 from agent.core import AgentCore
-from tests.fleetdoc import running
+from tests.fleetdoc import mission, running
 
 TARGET = np.array([10.0, 60.0])
 
 
+_MISSION = mission(starts={"a1": (-40.0, 0.0), "a2": (40.0, 0.0), "a3": (0.0, 80.0),
+                           "t": (10.0, 60.0)})
+
+
 def _core(vid: str = "a1", seed: int = 5) -> AgentCore:
-    return AgentCore(*running(vid, seed))
+    return AgentCore(*running(vid, seed, _MISSION))
 
 
 def _pair(seed_a: int = 5, seed_b: int = 6):
@@ -160,7 +164,7 @@ def test_a_link_lost_in_one_direction_or_from_one_peer_only():
     assert all(f.consensus_applied == () for o in outs[1:] for f in o[1].filters)
     assert any(f.consensus_applied for o in outs for f in o[0].filters)  # a1 still hears a2
     # a3 keeps reaching a2: a2 hears someone, so the cut from a1 alone is no dropout
-    c3 = AgentCore(_cfg("a3", seed=7))
+    c3 = _core("a3", 7)
     c3.on_own_state(2.0, np.array([0.0, 80.0]), 0.0)
     for k in range(10):
         t = 2.0 + k * 0.1

@@ -139,10 +139,7 @@ def test_bad_net_lines_are_refused_with_a_reason(line, reason):
     assert e.value.reason == reason
 
 
-BASE = {"vehicle": {"id": "a1"}, "mavlink": {"endpoint": "udpin:127.0.0.1:1"},
-        "datum": {"lat": 42.0, "lon": -71.0},
-        "area": {"xmin": 0.0, "ymin": 0.0, "xmax": 10.0, "ymax": 10.0},
-        "filters": {"pf": {}}}
+BASE = {"vehicle": {"id": "a1"}, "mavlink": {"endpoint": "udpin:127.0.0.1:1"}}
 
 
 def test_sensor_config_krakensdr_and_net():

@@ -230,14 +230,11 @@ def test_core_fuses_a_steps_messages_in_one_call():
     def factory(kind, params, area, rng):
         return Spy(make_estimator(kind, params, area, rng))
 
-    cfg = parse_config({
-        "seed": 1, "vehicle": {"id": "a1"}, "mavlink": {"endpoint": "udpin:127.0.0.1:1"},
-        "datum": {"lat": 41.7, "lon": -71.3},
-        "area": {"xmin": -100, "ymin": -20, "xmax": 100, "ymax": 120},
-        "sensor": {"sigma_deg": 2.0},
-        "filters": {"pf": {"num_particles": 500}},
-    })
-    core = AgentCore(cfg, estimator_factory=factory)
+    from tests.fleetdoc import mission, running
+
+    cfg, ap = running("a1", 1, mission(filters=[
+        {"name": "pf", "kind": "pf", "params": {"num_particles": 500}}]))
+    core = AgentCore(cfg, ap, estimator_factory=factory)
     core.on_own_state(0.0, np.array([0.0, 0.0]), 0.0)
     core.step(0.0)
     rng = np.random.default_rng(2)
@@ -256,16 +253,18 @@ def test_sixteen_agents_track_with_pure_cores():
     1 m/s target within the K = 2 loopback bound (6 m RMSE after a 10 s warm-up).
     Measured: worst agent and filter 3.7 m (a16, bayes); 500 particles keep it short."""
     import sim.missions
-    from basestation.layout import with_agents
-    from sim.missions import agent_config
+    from agent.applied import applied
+    from agent.layout import with_agents
+    from sim.missions import vehicle_config, with_particles
 
-    m = with_agents(sim.missions.load(1), 16)
+    m = with_particles(with_agents(sim.missions.load(1), 16), 500)
     ids = [v.id for v in m.agents]
     cores = []
     for i, v in enumerate(m.agents):
-        d = agent_config(m, v.id, 1 + 10 * i, 500)
+        d = vehicle_config(m, v.id, 1 + 10 * i)
         d["mavlink"] = {"endpoint": "udpin:127.0.0.1:1"}
-        c = AgentCore(parse_config(d))
+        cfg = parse_config(d)
+        c = AgentCore(cfg, applied(cfg, m))
         c.on_own_state(0.0, np.array(v.start), 0.0)
         cores.append(c)
     err: dict[str, list[float]] = {}

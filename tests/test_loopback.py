@@ -101,12 +101,13 @@ def test_sixteen_agent_fleet_plan(tmp_path: Path) -> None:
     assert kinds.count("vehicle-sim") == 17 and kinds.count("agent") == 16
     assert kinds.count("target") == 1 and kinds.count("base") == 1
     assert len(set(fleet.endpoints.values())) == 18
+    sent = load_mission(tmp_path / "mission.toml")
     for v in m.agents:
-        cfg = parse_config(tomllib.loads((tmp_path / "config" / f"{v.id}.toml").read_text()),
-                           tmp_path)
-        assert len(cfg.zenoh.connect) == 17 and cfg.step_rate_hz == m.agent.step_hz
-        assert cfg.filter("pf").params["M"] == 2000 and cfg.filter("pf").gossip_rate_hz == 2.0
-    assert load_mission(tmp_path / "mission.toml") == m
+        cfg = load_config(tmp_path / "config" / f"{v.id}.toml")
+        ap = applied(cfg, sent)
+        assert len(cfg.zenoh.connect) == 17 and ap.step_rate_hz == m.agent.step_hz
+        assert ap.filter("pf").params["M"] == 2000 and ap.filter("pf").gossip_rate_hz == 2.0
+    assert sent == m
 
 
 def _gone(pid: int) -> bool:

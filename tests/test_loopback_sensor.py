@@ -39,7 +39,10 @@ def test_planned_configs_use_the_real_driver_and_one_doa_sim(tmp_path: Path, sen
         data = tomllib.loads((tmp_path / "config" / f"{a}.toml").read_text())
         cfg = parse_config(data, tmp_path / "config")
         assert cfg.sensor.kind == sensor and cfg.sensor.real is not None
-        assert cfg.state_rate_hz == m.agent.bearing_hz  # one reading per published state
+        assert cfg.deprecations == ()  # the field form: the vehicle only
+        # one reading per published state: the mission the base sends publishes at the
+        # bearing rate
+        assert fleet.mission.agent.state_hz == m.agent.bearing_hz
         where = cfg.sensor.real.url if sensor == "krakensdr" else cfg.sensor.real.address
         assert where.startswith("http://127.0.0.1:" if sensor == "krakensdr" else "127.0.0.1:")
         assert where.split(":")[-1].split("/")[0] in " ".join(sims[0].argv)

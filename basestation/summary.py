@@ -41,6 +41,9 @@ from protocol.peers import SENDER_KINDS, SILENT_AFTER_S, Outage, outages
 from protocol.topics import LOCAL_DROP, local_topic
 
 WARMUP_S = 10.0
+#: Refusals that are no link loss: our own echo, a filter this agent does not run (yet:
+#: before its mission is applied, or after a switch), so not counted as dropped.
+NOT_LINK_DROPS = ("self", "unknown_filter")
 WINDOW_SLACK_S = 0.5
 
 
@@ -134,7 +137,8 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
                 elif (info is not None and info.kind in ("particles", "tiles")
                       and info.owner != a and info.filter is not None):
                     received[info.filter] += 1
-                elif r.topic == local_topic(a, LOCAL_DROP) and isinstance(r.data, dict):
+                elif r.topic == local_topic(a, LOCAL_DROP) and isinstance(r.data, dict) \
+                        and r.data.get("reason") not in NOT_LINK_DROPS:
                     drops[str(r.data.get("filter"))].append(r.log_time_ns / 1e9)
                 elif isinstance(m, Health) and m.process == a:
                     health = m

@@ -447,9 +447,9 @@ def _events(inputs: RunInputs, agent: str) -> list[tuple]:
 
     The messages are what the live agent would have received or recorded (own state
     on ``local/<agent>/own_state``, peers' and the target's states on their mesh keys,
-    bearings on ``local/<agent>/bearing``), so :func:`agent.feed.feed` /
-    :func:`agent.feed.feed_local` apply them exactly as live. Synthesised states carry
-    lat/lon 0 (the core uses east/north only).
+    bearings on ``local/<agent>/bearing`` with the own position of their time), so
+    :func:`agent.feed.feed` / :func:`agent.feed.feed_local` apply them exactly as live.
+    Synthesised states carry lat/lon 0 (the core uses east/north only).
     """
     keys = Keys(inputs.mission.prefix)
     roles = {inputs.target: "target", **dict.fromkeys(inputs.agents, "agent")}
@@ -469,8 +469,14 @@ def _events(inputs: RunInputs, agent: str) -> list[tuple]:
     for t, p in zip(inputs.target_t, inputs.target_pos, strict=True):
         ev.append((float(t), 2, keys.state(inputs.target), state(inputs.target, float(t), p)))
     bear = local_topic(agent, LOCAL_BEARING)
-    for t, br, sg in zip(a.bear_t, a.bearing, a.sigma, strict=True):
-        ev.append((float(t), 3, bear, Bearing(agent, float(t), float(br), float(sg), 0.0, 0.0)))
+    # a bearing is applied at the own position the core holds then: the last own state
+    # at or before it (own states sort before bearings of the same time)
+    last = np.searchsorted(a.state_t, a.bear_t, side="right") - 1
+    for t, br, sg, k in zip(a.bear_t, a.bearing, a.sigma, last, strict=True):
+        if k < 0:
+            continue  # no own position yet: the core would refuse it
+        e, n = (float(x) for x in a.state_pos[k])
+        ev.append((float(t), 3, bear, Bearing(agent, float(t), float(br), float(sg), e, n)))
     ev.sort(key=lambda e: (e[0], e[1]))
     return ev
 

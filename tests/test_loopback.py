@@ -26,6 +26,7 @@ from agent.config import load_config
 from agent.layout import with_agents
 from agent.mission import MissionError
 from agent.mission import load as load_mission
+from basestation.summary import NOT_LINK_DROPS
 from protocol import Estimate, LinkCommand, VehicleState
 from protocol.log import read_log, scan_log
 from sim.loopback import agent_config, parse_schedule, plan, toml_text
@@ -187,7 +188,9 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
         ests = [r.message for r in recs if isinstance(r.message, Estimate)
                 and r.message.filter == f]
         drops = [r.log_time_ns / 1e9 for r in recs
-                 if r.topic == f"local/{a}/drop" and r.data.get("filter") == f]
+                 if r.topic == f"local/{a}/drop" and r.data.get("filter") == f
+                 # (gossip for a filter not running yet, before the mission, is no link loss)
+                 and r.data.get("reason") not in NOT_LINK_DROPS]
         rx = [r for r in recs if r.topic.endswith(f"/filter/{f}/particles")
               or r.topic.endswith(f"/filter/{f}/tiles")]
         rx = [r for r in rx if not r.topic.startswith(f"pfleet/{a}/")]

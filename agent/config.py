@@ -1,10 +1,10 @@
 """The vehicle config: who this process is and how it reaches its vehicle and the mesh.
 
 It holds only the vehicle: id and role, the autopilot link, the Zenoh identity and
-endpoints, the mesh prefix, the DoA sensor driver, the run directory, the seed and
-where the last accepted mission is cached. Everything a fleet shares (datum, area,
-filters and their parameters, rates, subset size, sigma, link rules) arrives in the
-Mission (:mod:`agent.mission`; applied by :mod:`agent.applied`).
+endpoints, the mesh prefix, the fleet identity (``[security]``), the DoA sensor driver,
+the run directory, the seed and where the last accepted mission is cached. Everything
+a fleet shares (datum, area, filters and their parameters, rates, subset size, sigma,
+link rules) arrives in the Mission (:mod:`agent.mission`; applied by :mod:`agent.applied`).
 
 ``load_config(path)`` reads a file with :mod:`tomllib`; ``parse_config(data, base_dir)``
 validates an already-parsed mapping. Every error is a :class:`ConfigError` whose
@@ -65,6 +65,7 @@ class MavlinkConfig:
     endpoint: str
     signing_key_file: Path | None = None
     stale_after_s: float = 2.0
+    sysid: int | None = None  # the autopilot's system id; None = the first heard (bench)
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,20 @@ class ZenohConfig:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = True
     config_file: Path | None = None
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    """``[security]``: the fleet identity (docs/security.md). Secure unless ``insecure``.
+
+    ``keys_dir`` holds ``ca.pem``, ``<id>.pem``, ``<id>.key`` and ``roster.json``
+    (``pfleet keys``); ``state_dir`` keeps the replay memory across restarts
+    (default: ``<run_dir>/../state``).
+    """
+
+    keys_dir: Path | None = None
+    state_dir: Path | None = None
+    insecure: bool = False
 
 
 @dataclass(frozen=True)
@@ -111,6 +126,7 @@ class AgentConfig:
     vehicle: VehicleConfig
     mavlink: MavlinkConfig
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
     prefix: str = "pfleet"
     sensor: SensorConfig = field(default_factory=SensorConfig)
     run_dir: Path = Path("runs/latest")
@@ -253,19 +269,29 @@ def _mavlink(t: _Table, base: Path) -> MavlinkConfig:
         endpoint=t.str("endpoint"),
         signing_key_file=t.path_("signing_key_file", base, None),
         stale_after_s=t.float("stale_after_s", 2.0, **_POS),
+        sysid=_sysid(t),
     )
     t.done()
     return m
 
 
+def _sysid(t: _Table) -> int | None:
+    v = t.int("sysid", None, min=1, what="int in [1, 255]")
+    if v is not None and v > 255:
+        raise ConfigError(f"{t.where('sysid')}: expected int in [1, 255], got {v}")
+    return v
+
+
 def _zenoh(t: _Table, base: Path) -> ZenohConfig:
     config_file = t.path_("config_file", base, None)
     if config_file is not None:
-        others = sorted(k for k in ("mode", "listen", "connect", "multicast_scouting") if t.has(k))
+        others = sorted(k for k in ("mode", "connect", "multicast_scouting") if t.has(k))
         if others:
             raise ConfigError(f"{t.where(others[0])}: cannot be combined with zenoh.config_file")
+        # listen may: one shared zenoh.json5, each host listening on its own address
+        z = ZenohConfig(config_file=config_file, listen=t.strlist("listen", ()))
         t.done()
-        return ZenohConfig(config_file=config_file)
+        return z
     z = ZenohConfig(
         mode=t.str("mode", "peer", choices=ZENOH_MODES),
         listen=t.strlist("listen", ()),
@@ -274,6 +300,14 @@ def _zenoh(t: _Table, base: Path) -> ZenohConfig:
     )
     t.done()
     return z
+
+
+def _security(t: _Table, base: Path) -> SecurityConfig:
+    s = SecurityConfig(keys_dir=t.path_("keys_dir", base, None),
+                       state_dir=t.path_("state_dir", base, None),
+                       insecure=t.bool("insecure", False))
+    t.done()
+    return s
 
 
 def _sensor(t: _Table, notes: list[str]) -> SensorConfig:
@@ -317,6 +351,7 @@ def parse_config(data: Mapping[str, Any], base_dir: Path | str = ".") -> AgentCo
         vehicle=_vehicle(top.table("vehicle")),
         mavlink=_mavlink(top.table("mavlink"), base),
         zenoh=_zenoh(top.table("zenoh", {}), base),
+        security=_security(top.table("security", {}), base),
         prefix=_prefix(top, notes),
         sensor=_sensor(top.table("sensor", {}), notes),
         run_dir=top.path_("run_dir", base, "runs/latest"),

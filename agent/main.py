@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", required=True, metavar="FILE.toml", help="agent config file")
     ap.add_argument("--run-dir", default=None, help="override the config's run_dir")
     ap.add_argument("--check", action="store_true", help="validate the config and exit")
+    ap.add_argument("--insecure", action="store_true",
+                    help="bench mode: plain TCP, unsigned commands accepted (logs a warning, "
+                         "flagged in Health; same as [security] insecure = true)")
     ap.add_argument("--log-level", default="INFO",
                     choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="console log level")
     return ap
@@ -51,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pfleet agent: {args.config}: warning: {note}", file=sys.stderr)
     if args.run_dir is not None:
         cfg = replace(cfg, run_dir=Path(args.run_dir))
+    if args.insecure:
+        cfg = replace(cfg, security=replace(cfg.security, insecure=True))
     if args.check:
         from agent.preflight import cached_mission_text
 
@@ -70,9 +75,14 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    from protocol.fleet_security import SecurityError
+
     try:
         rc = AgentNode(cfg, stop).run()
         return EXIT_INTERRUPTED if rc == 0 and signal.SIGINT in got else rc
+    except SecurityError as e:
+        print(f"pfleet agent: {e}", file=sys.stderr)
+        return 2
     except Exception as e:
         logging.getLogger("pfleet.agent").exception("agent failed: %s", e)
         return 1

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from agent.bounds import DEFAULT_MAX_SPEED
 from agent.estimators.api import FILTER_KINDS, Area
 from agent.estimators.factory import COMMON_DEFAULTS, PF_DEFAULTS
 from agent.geo import LocalFrame
@@ -141,6 +142,7 @@ class Mission:
     agent: AgentParams
     dropouts: tuple[LinkSpec, ...] = ()  # protocol.linkspec; start and duration always set
     prefix: str = "pfleet"
+    max_speed: float = DEFAULT_MAX_SPEED  # m/s; the vehicles refuse faster commands
 
     @property
     def frame(self) -> LocalFrame:
@@ -294,10 +296,11 @@ def from_dict(data: dict[str, Any]) -> Mission:
     root.unknown({"mission", "datum", "area", "vehicles", "agents", "dropout", "mesh"})
 
     meta = root.get("mission") or _At({}, "mission")
-    meta.unknown({"name", "description", "duration"})
+    meta.unknown({"name", "description", "duration", "max_speed"})
     name = meta.get("name").string() if meta.get("name") else "mission"
     desc = meta.get("description").string() if meta.get("description") else ""
     duration = _opt_num(meta, "duration", 120.0, lo=0.0, lo_open=True)
+    max_speed = _opt_num(meta, "max_speed", DEFAULT_MAX_SPEED, lo=0.0, hi=20.0, lo_open=True)
 
     datum = root.get("datum", required=True)
     datum.unknown({"lat", "lon"})
@@ -307,6 +310,7 @@ def from_dict(data: dict[str, Any]) -> Mission:
 
     area = _area(root.get("area", required=True))
     vehicles = _vehicles(root.get("vehicles", required=True), frame)
+    _check_speeds(vehicles, max_speed)
     agent = _agent_params(root.get("agents") or _At({}, "agents"))
     # links may also name the default-layout agents a loopback adds (agent.layout)
     ids = {v.id for v in vehicles if v.role == "agent"} | {
@@ -336,7 +340,19 @@ def from_dict(data: dict[str, Any]) -> Mission:
         agent=agent,
         dropouts=dropouts,
         prefix=prefix,
+        max_speed=max_speed,
     )
+
+
+def _check_speeds(vehicles: tuple[Vehicle, ...], max_speed: float) -> None:
+    """No plan faster than ``[mission] max_speed`` (the vehicles would refuse it)."""
+    for v in vehicles:
+        for i, step in enumerate(v.plan):
+            fast = max(step.speeds, default=0.0)
+            if fast > max_speed:
+                raise MissionError(
+                    f"vehicles.{v.id}.plan[{i}].speed: {fast:g} m/s is above "
+                    f"mission.max_speed ({max_speed:g} m/s)")
 
 
 def _area(t: _At) -> Area:
@@ -689,7 +705,8 @@ def to_document(m: Mission) -> dict[str, Any]:
     """The mission as a TOML-shaped plain dict (parses back to an equal Mission)."""
     a = m.agent
     return {
-        "mission": {"name": m.name, "description": m.description, "duration": m.duration},
+        "mission": {"name": m.name, "description": m.description, "duration": m.duration,
+                    "max_speed": m.max_speed},
         "datum": {"lat": m.datum[0], "lon": m.datum[1]},
         "area": {"xmin": m.area.xmin, "ymin": m.area.ymin, "xmax": m.area.xmax,
                  "ymax": m.area.ymax},

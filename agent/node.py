@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from agent.applied import describe
+from agent.bounds import Bounds, bounds_for, violation
 from agent.commands import CommandRunner
 from agent.config import AgentConfig, core_document
 from agent.core import AgentCore, StepOutput
@@ -51,8 +52,10 @@ from agent.feed import (
     local_topic,
 )
 from agent.geo import LocalFrame
+from agent.mission import to_document
 from agent.mission_intake import MissionIntake
 from agent.publish import step_messages
+from agent.security import LOCAL_REFUSED, agent_security, command_id
 from protocol.codec import encode
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
 from protocol.keys import Keys
@@ -80,6 +83,8 @@ _DRAIN_BATCH = 2000
 _REJECT_LOG_S = 5.0
 #: ... and at most this many ``local/{id}/reject`` records per second.
 _REJECT_RECORDS_PER_S = 5
+#: distinct senders counted per link (``link.<sender>.ok|lost``); bounds the Health map
+_LINK_SENDERS_MAX = 64
 
 
 class RateLimiter:
@@ -126,7 +131,10 @@ def zenoh_spec(cfg: AgentConfig) -> dict[str, Any]:
     """The ``protocol.mesh.make_config`` dict of an agent config."""
     z = cfg.zenoh
     if z.config_file is not None:
-        return {"config_file": str(z.config_file)}
+        spec: dict[str, Any] = {"config_file": str(z.config_file)}
+        if z.listen:  # this host's own address (the shared file listens nowhere)
+            spec["listen"] = list(z.listen)
+        return spec
     return {"mode": z.mode, "listen": list(z.listen), "connect": list(z.connect),
             "multicast_scouting": z.multicast_scouting}
 
@@ -139,7 +147,7 @@ def vehicle_link(cfg: AgentConfig, frame: LocalFrame | None) -> Any:
     kwargs: dict[str, Any] = {"stale_after_s": m.stale_after_s}
     if m.signing_key_file is not None:
         kwargs["signing_key_file"] = str(m.signing_key_file)
-    return VehicleLink(m.endpoint, frame, **kwargs)
+    return VehicleLink(m.endpoint, frame, m.sysid, **kwargs)
 
 
 class AgentNode:
@@ -153,6 +161,8 @@ class AgentNode:
         self.keys = Keys(cfg.prefix)
         self.frame: LocalFrame | None = None  # the applied mission's datum
         self.core = AgentCore(cfg)
+        self.security = agent_security(cfg)
+        self.bounds: Bounds | None = None  # the applied mission's (agent.bounds)
         self.counters = Counters()
         self.missions = MissionIntake(self.core, self._record, self._ack, self.counters.inc)
         self.inbox = Inbox(maxlen=10_000, keep_rejected=True)
@@ -161,6 +171,7 @@ class AgentNode:
         self._reject_records: list[float] = []
         self._pubs: dict[str, Any] = {}
         self._link_cmds: dict[str, tuple[bool, str]] = {}
+        self._link_senders: set[str] = set()
         self._log: LogWriter | None = None
         self._mesh: Any = None
         self._vehicle: Any = None
@@ -192,9 +203,24 @@ class AgentNode:
                 log.warning("publish on %s failed: %s", key, e)
         self._record(key, data, t_ns)
 
-    def _ack(self, command_id: str, ok: bool, detail: str, t_ns: int) -> None:
-        self._publish(self.keys.ack(self.id), CommandAck(command_id, self.id, ok, detail[:4000]),
-                      t_ns, command=True)
+    def _ack(self, command_id: str, ok: bool, detail: str, t_ns: int, reason: str = "") -> None:
+        ack = CommandAck(command_id, self.id, ok, detail[:4000], reason=reason)
+        self._publish(self.keys.ack(self.id), self.security.sign_ack(ack, t_ns / 1e9), t_ns,
+                      command=True)
+
+    def _refused(self, item: Received, msg: Message, t_ns: int) -> bool:
+        """Refuse (ack, count, record) a command that fails authentication; True if so."""
+        reason = self.security.check_command(item.payload, msg, t_ns / 1e9)
+        if reason is None:
+            return False
+        self.counters.inc(f"auth.refused.{reason}")
+        self._record(local_topic(self.id, LOCAL_REFUSED), {
+            "key": item.key, "type": msg.TYPE, "reason": reason,
+            "issuer": getattr(msg, "issuer", "")}, t_ns)
+        if self._reject_log.allow(f"refused.{reason}", t_ns / 1e9):
+            log.warning("refused %s on %s: %s", msg.TYPE, item.key, reason)
+        self._ack(command_id(msg), False, f"refused: {reason}", t_ns, reason)
+        return True
 
     # ------------------------------------------------------------------ inbox
     def _reject(self, item: Received, t_ns: int) -> None:
@@ -226,6 +252,11 @@ class AgentNode:
         if msg is None:
             self._reject(item, t_ns)
             return
+        if isinstance(msg, (VehicleCommand, Mission, LinkCommand)):
+            if isinstance(msg, VehicleCommand) and msg.target not in (self.id, "all"):
+                return
+            if self._refused(item, msg, t_ns):
+                return
         if isinstance(msg, VehicleCommand):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self._vehicle_command(msg, t_ns)
@@ -245,6 +276,7 @@ class AgentNode:
         fed = feed(self.core, self.keys, item.key, msg, t)
         if fed.verdict is not None:
             kind = _kind_of(msg)
+            self._count_link(fed.sender, fed.verdict.accepted)
             if fed.verdict.accepted:
                 self.counters.inc(f"consensus_in.{kind}")
             else:
@@ -258,14 +290,32 @@ class AgentNode:
         ap = self.core.applied
         if ap is not None and self._vehicle is not None and self._runner is not None:
             self.frame = self._vehicle.frame = self._runner.frame = ap.frame
+            self.bounds = bounds_for(ap.area, to_document(ap.mission))
             log.info("running mission %s v%d", ap.mission_id, ap.version)
+
+    def _count_link(self, sender: str | None, accepted: bool) -> None:
+        """Per directed link ``sender>self`` counters (the base station's link matrix)."""
+        if sender is None or sender == self.id:
+            return
+        if sender not in self._link_senders:
+            if len(self._link_senders) >= _LINK_SENDERS_MAX:
+                return
+            self._link_senders.add(sender)
+        self.counters.inc(f"link.{sender}.{'ok' if accepted else 'lost'}")
 
     def _vehicle_command(self, cmd: VehicleCommand, t_ns: int) -> None:
         if cmd.target not in (self.id, "all"):
             return
         self.counters.inc("commands.vehicle")
-        if self.frame is None:
+        if self.frame is None or self.bounds is None:
             self._ack(cmd.command_id, False, "no mission yet (no datum to place it)", t_ns)
+            return
+        why = violation(cmd.kind, cmd.params, self.bounds, self.frame.to_local)
+        if why is not None:
+            self.counters.inc("bounds.refused")
+            self._record(local_topic(self.id, LOCAL_REFUSED), {
+                "type": cmd.TYPE, "reason": "out_of_bounds", "detail": why}, t_ns)
+            self._ack(cmd.command_id, False, f"refused: {why}", t_ns, "out_of_bounds")
             return
         assert self._runner is not None
         earlier = self._runner.submit(cmd)
@@ -386,7 +436,8 @@ class AgentNode:
         peer_counters, peers = self.peers.health(t_ns)
         c.update(peer_counters)
         msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters,
-                     sensor=sensor, peers=peers, mission=describe(self.core.applied))
+                     sensor=sensor, peers=peers, insecure=self.security.insecure,
+                     mission=describe(self.core.applied))
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
@@ -409,7 +460,8 @@ class AgentNode:
                 "prefix": cfg.prefix, "config": repr(cfg)[:4000]}
         self._log = stack.enter_context(LogWriter(run_dir / f"{self.id}.mcap", metadata=meta))
         self._record(local_topic(self.id, LOCAL_CONFIG), core_document(cfg), time.time_ns())
-        self._mesh = stack.enter_context(Mesh(zenoh_spec(cfg), self.keys))
+        self._mesh = stack.enter_context(Mesh(self.security.zenoh_config(zenoh_spec(cfg)),
+                                              self.keys))
         self._vehicle = vehicle_link(cfg, self.frame)
         self._vehicle.start(wait=False)
         stack.callback(self._vehicle.close)

@@ -56,7 +56,7 @@ from typing import Any
 
 from agent.clitools import add_log_level, deprecated_alias, setup_logging
 
-CHECKS = ("config", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
+CHECKS = ("config", "security", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
 PASS, WARN, FAIL, SKIP = "pass", "warn", "fail", "skip"
 #: Rough recording volume of one agent with the default three filters, MB per hour
 #: (states, gossip received, tiles, own publications, step records).
@@ -400,7 +400,9 @@ def _gather_mesh(cfg: Any, a: argparse.Namespace) -> tuple[dict[str, str], set[s
     session_spec = {**spec, "listen": []}
     offsets: dict[str, list[float]] = {}
     members: set[str] = set()
-    with Mesh(session_spec, keys) as mesh:
+    from agent.security import agent_security
+
+    with Mesh(agent_security(cfg).zenoh_config(session_spec), keys) as mesh:
         inbox = Inbox(maxlen=10_000)
         mesh.subscribe(keys.state(), inbox)
         mesh.subscribe(keys.health(), inbox)
@@ -474,6 +476,10 @@ def gather(a: argparse.Namespace) -> list[Check]:
         return [first] + [Check(n, SKIP, "config invalid") for n in CHECKS[1:]]
     checks = [check_config(a.config, None, f"{cfg.vehicle.role} {cfg.vehicle.id}, "
                                            f"{cached_mission_text(cfg)}")]
+    from agent.preflight_security import check_security
+
+    checks.append(Check("security", SKIP, "--skip") if "security" in skip
+                  else check_security(cfg, Check, PASS, WARN, FAIL))
     if {"heartbeat", "gps"} - skip:
         got = _gather_autopilot(cfg, a)
         checks += [c if c.name not in skip else Check(c.name, SKIP, "--skip") for c in got]

@@ -1,7 +1,8 @@
 """The live view: a pure function of what the base station knows -> a text table.
 
 ``render(ViewInput)`` returns the whole screen as a string (no colours, no cursor
-codes; the shell clears the terminal or, with ``--view plain``, just prints it). A
+codes); :func:`tty_frame` wraps it for a terminal that is repainted in place, and with
+``--view plain`` the shell just prints it. A
 vehicle unheard for :data:`basestation.monitor.SILENT_AFTER_S` seconds is marked
 ``!! SILENT`` in its row and counted in the header; a vehicle whose Health names another
 mission version than the one the base station sends (or none) is flagged ``!!`` in the
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from basestation.monitor import Monitor, counter_totals
+from basestation.security_view import security_lines
 from protocol import Health
 
 
@@ -39,6 +41,25 @@ class ViewInput:
     events: tuple[str, ...] = ()  # recent log lines (newest last)
     mission_version: int | None = None  # the version the base station sends (None: unknown)
     clock_note: str = ""  # what the mission clock waits for / how it started ("" = all acked)
+    insecure: bool = False  # the base station itself runs insecure
+    security_counters: dict[str, int] = field(default_factory=dict)  # base's auth.* counters
+
+
+#: cursor home; clear to end of line; clear to end of screen; synchronized update on/off
+HOME, EOL, EOS = "\x1b[H", "\x1b[K", "\x1b[J"
+SYNC_ON, SYNC_OFF = "\x1b[?2026h", "\x1b[?2026l"
+
+
+def tty_frame(text: str) -> str:
+    """``text`` as one in-place repaint without flicker.
+
+    Instead of clearing the screen (a blank flash every frame), the cursor goes home
+    and each line overwrites the last frame's, clearing only what is left of it to the
+    right; then the rest of the screen below is cleared. The whole frame is wrapped in
+    the synchronized-update mode (DEC 2026), which terminals without it ignore.
+    """
+    lines = text.rstrip("\n").split("\n")
+    return SYNC_ON + HOME + "".join(f"{x}{EOL}\r\n" for x in lines) + EOS + SYNC_OFF
 
 
 def _num(x: float | None, fmt: str = "{:7.1f}", none: str = "-") -> str:
@@ -166,6 +187,7 @@ def render(v: ViewInput) -> str:
                      "mavlink", "health age"], rows)
     if m.last_reject:
         lines.append(f"last rejected: {m.last_reject}")
+    lines += security_lines(m.health, v.insecure, v.security_counters)
     if v.events:
         lines.append("")
         lines += [f"  {e}" for e in v.events[-5:]]

@@ -16,7 +16,10 @@ period. Children also get SIGTERM if this process dies (``PR_SET_PDEATHSIG``). W
 child exits on its own, loopback names it, its exit status and the last lines of its output
 (``RUN_DIR/logs/<name>.log``), stops the rest and exits 1. Finally it writes
 ``RUN_DIR/summary.json`` (computed from the recorded logs, :mod:`basestation.summary`)
-and prints it as a table. Also written: ``RUN_DIR/mission.toml`` (the fleet actually
+and prints it as a table, then draws ``RUN_DIR/run.png`` (tracks, estimates, error
+over time with the link-loss windows shaded: :mod:`basestation.run_figure`) and prints its
+path (not after Ctrl-C, which should stop at once: ``pfleet log plot RUN_DIR`` draws
+it). Also written: ``RUN_DIR/mission.toml`` (the fleet actually
 run) and ``RUN_DIR/fleet.json`` (pids, endpoints: ``pfleet dropout --run-dir`` uses it).
 """
 
@@ -42,7 +45,9 @@ from agent.clitools import add_log_level
 from agent.layout import with_agents
 from agent.mission import Mission, MissionError, link_spec, to_document
 from agent.mission import load as load_mission
+from basestation.run_figure import run_figure
 from basestation.summary import summarize, table
+from basestation.web.hook import add_web_args, parse_web
 from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
 from sim.missions import vehicle_config, with_particles
@@ -73,6 +78,7 @@ class Fleet:
     run_dir: Path
     procs: list[Proc] = field(default_factory=list)
     endpoints: dict[str, str] = field(default_factory=dict)
+    keys: Path | None = None  # fleet keys directory (None: insecure bench mode)
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -80,6 +86,16 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _port_free(host: str, port: int) -> bool:
+    """Whether ``host:port`` (TCP) can be bound right now."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
 
 
 def parse_schedule(text: str, agents: list[str]) -> tuple[LinkSpec, ...]:
@@ -112,14 +128,31 @@ def parse_schedule(text: str, agents: list[str]) -> tuple[LinkSpec, ...]:
     return tuple(sorted(out, key=lambda s: s.start))
 
 
+def make_fleet_keys(m: Mission, run_dir: Path) -> Path:
+    """A throwaway fleet CA and one identity per process in ``RUN_DIR/keys``."""
+    from protocol.pki import init_ca, issue
+
+    keys = run_dir / "keys"
+    init_ca(keys, name=f"pfleet loopback CA {run_dir.name}")
+    for v in m.vehicles:
+        issue(keys, v.id, v.role)
+    issue(keys, "base", "base")
+    issue(keys, "tool", "tool")  # pfleet dropout --run-dir
+    issue(keys, "doa-sim", "observer")  # --sensor krakensdr|net: it only listens
+    return keys
+
+
 def agent_config(m: Mission, vid: str, run_dir: Path, mav_port: int, listen: str,
-                 connect: list[str], seed: int) -> dict[str, Any]:
+                 connect: list[str], seed: int, keys: Path | None = None) -> dict[str, Any]:
     """The ``pfleet agent`` config of vehicle ``vid``, in exactly the field form
-    (``agent/config.py``: the vehicle only; the base station sends the mission)."""
+    (``agent/config.py``: the vehicle only; the base station sends the mission).
+    ``keys``: the fleet keys directory; None = insecure bench mode."""
     cfg = vehicle_config(m, vid, seed, sensor_seed=seed + 1000)
     cfg["run_dir"] = str(run_dir)
     cfg["mission_cache"] = str(run_dir / "cache" / f"{vid}.mission")
-    cfg["mavlink"] = {"endpoint": f"udpin:127.0.0.1:{mav_port}"}
+    cfg["security"] = ({"keys_dir": str(keys), "state_dir": str(run_dir / "state")}
+                       if keys is not None else {"insecure": True})
+    cfg["mavlink"] = {"endpoint": f"udpin:127.0.0.1:{mav_port}", "sysid": m.vehicle(vid).sysid}
     cfg["zenoh"] = {"mode": "peer", "listen": [listen], "connect": connect,
                     "multicast_scouting": False}
     return cfg
@@ -138,14 +171,18 @@ def _pfleet(*args: str) -> list[str]:
 
 
 def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
-         duration: float, sensor: str = "simulated", log_level: str = "INFO") -> Fleet:
+         duration: float, sensor: str = "simulated", log_level: str = "INFO",
+         insecure: bool = False, web: str = "off") -> Fleet:
     """Write configs and the mission into ``run_dir``; the processes to start (not started).
 
     ``particles`` goes into the mission (every particle filter's ``num_particles``): the
     agents run what the base station sends, nothing else. ``sensor`` ``krakensdr`` /
     ``net``: the agents read their bearings through that real driver from one
     ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them; the mission
-    then publishes states at least at the bearing rate (one reading per state)."""
+    then publishes states at least at the bearing rate (one reading per state).
+    Secure unless ``insecure``: a throwaway fleet CA in ``RUN_DIR/keys``, mutual TLS
+    (``tls/`` endpoints), access control and signed commands (docs/security.md).
+    ``web``: the base station's ``--web``."""
     m = with_particles(m, particles)
     if sensor != "simulated":
         a = m.agent
@@ -162,7 +199,10 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
     fleet = Fleet(m, run_dir)
     names = [v.id for v in m.vehicles]
     zports = {n: free_port() for n in [*names, "base"]}
-    fleet.endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zports.items()}
+    keys = None if insecure else make_fleet_keys(m, run_dir)
+    fleet.keys = keys
+    scheme = "tcp" if insecure else "tls"
+    fleet.endpoints = {n: f"{scheme}/127.0.0.1:{p}" for n, p in zports.items()}
     frame = m.frame
     logs = run_dir / "logs"
     agent_ids = [v.id for v in m.agents]
@@ -177,7 +217,8 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             "--heading", f"{v.heading_deg % 360.0:.1f}", "--seed", str(seed + i),
             "--log-level", "WARNING"), logs / f"sim-{v.id}.log", "vehicle-sim"))
         others = [e for n, e in fleet.endpoints.items() if n != v.id]
-        cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id], others, seed + 10 * i)
+        cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id], others, seed + 10 * i,
+                           keys)
         if real is not None and v.role == "agent":
             cfg = real.configure(cfg, v.id)
         cfg_path = run_dir / "config" / f"{v.id}.toml"
@@ -190,10 +231,13 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
         doa_listen = f"tcp/127.0.0.1:{free_port()}"
         fleet.procs.append(Proc("doa-sim", _pfleet("doa-sim", *real.args(
             m.target.id, agent_ids, m.prefix, doa_listen, list(fleet.endpoints.values()),
-            seed + 2000)), logs / "doa-sim.log", "doa-sim"))
+            seed + 2000), *(["--insecure"] if keys is None else ["--keys", str(keys)])),
+            logs / "doa-sim.log", "doa-sim"))
     base_args = ["base", "--mission", str(mission_file), "--run-dir", str(run_dir),
                  "--listen", fleet.endpoints["base"], "--no-multicast-scouting",
-                 "--view", view, "--log-level", log_level]
+                 "--view", view, "--log-level", log_level, "--web", web]
+    base_args += (["--insecure"] if keys is None else
+                  ["--keys", str(keys), "--state-dir", str(run_dir / "state")])
     for n in names:
         base_args += ["--connect", fleet.endpoints[n]]
     fleet.procs.append(Proc("base", _pfleet(*base_args), logs / "base.log", "base",
@@ -309,6 +353,7 @@ def _fleet_json(fleet: Fleet) -> dict[str, Any]:
     return {
         "mission": fleet.mission.name, "prefix": fleet.mission.prefix,
         "endpoints": list(fleet.endpoints.values()),
+        "keys": str(fleet.keys) if fleet.keys else None, "insecure": fleet.keys is None,
         "processes": {p.name: {"pid": p.popen.pid if p.popen else None, "kind": p.kind,
                                "argv": p.argv, "log": str(p.log)} for p in fleet.procs},
     }
@@ -342,6 +387,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--view", choices=("auto", "tty", "plain", "none"), default="auto",
                    help="base station live view (auto: tty on a terminal, else plain to "
                         "RUN_DIR/logs/base.log)")
+    p.add_argument("--insecure", action="store_true",
+                   help="bench mode: plain TCP, no access control, unsigned commands "
+                        "(default: a throwaway fleet CA in RUN_DIR/keys, mutual TLS, signed "
+                        "commands; docs/security.md)")
+    add_web_args(p)
     return p.parse_args(argv)
 
 
@@ -380,14 +430,27 @@ def run(args: argparse.Namespace) -> int:
     view = args.view
     if view == "auto":
         view = "tty" if sys.stdout.isatty() else "plain"
+    if args.insecure:
+        print("pfleet loopback: WARNING --insecure: plain TCP, unsigned commands; anyone on "
+              "this host can command the fleet", file=sys.stderr)
+    try:
+        web = parse_web(args.web if args.web is not None else args.web_default)
+    except ValueError as e:
+        print(f"pfleet loopback: {e}", file=sys.stderr)
+        return 2
+    if web is not None and (web[1] == 0 or (args.web is None and not _port_free(*web))):
+        web = (web[0], free_port())  # port 0, or the default one is taken
+    web_arg = "off" if web is None else f"{web[0]}:{web[1]}"
     fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor,
-                 args.log_level)
+                 args.log_level, args.insecure, web_arg)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     outcome, dead = "interrupted", []
     sensor = "" if args.sensor == "simulated" else f", sensor {args.sensor}"
     print(f"pfleet loopback: {m.name}, {k} agents, {args.duration:g} s{sensor}, run dir "
           f"{run_dir}", flush=True)
+    if web is not None:
+        print(f"pfleet loopback: live web view at http://{web[0]}:{web[1]}/", flush=True)
     try:
         outcome, dead = supervise(fleet, args.duration, stop)
     finally:
@@ -418,6 +481,13 @@ def run(args: argparse.Namespace) -> int:
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(table(summary))
     print(f"summary: {run_dir / 'summary.json'}")
+    if outcome == "interrupted":  # Ctrl-C means "stop now": the picture can wait
+        print(f"figure: not drawn after Ctrl-C; `pfleet log plot {run_dir}` draws it")
+    else:
+        try:
+            print(f"figure: {run_figure(run_dir, summary, m)}")
+        except Exception as e:  # a picture must never cost the run's summary or exit code
+            print(f"pfleet loopback: no figure: {type(e).__name__}: {e}", file=sys.stderr)
     silent = sorted({r["agent"] for r in summary["rows"] if not r["estimates"]})
     if code == 0 and silent:
         # A run that recorded no estimate is a failure, not a table of dashes.

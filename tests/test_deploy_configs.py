@@ -7,6 +7,7 @@ import configparser
 import re
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ import pytest
 from agent.applied import applied
 from agent.config import load_config
 from agent.mission import load as load_mission
+from protocol.limits import ZENOH_RX_MAX_MESSAGE_SIZE
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -50,7 +52,7 @@ def test_every_shipped_file_loads_through_the_real_loaders(path: Path) -> None:
         cfg = load_config(path)
         assert cfg.deprecations == (), cfg.deprecations
         assert set(data) <= {"seed", "run_dir", "mission_cache", "vehicle", "mavlink", "zenoh",
-                             "mesh", "sensor"}
+                             "mesh", "sensor", "security"}
 
 
 @pytest.mark.parametrize("name", ["a1", "a2", "t"])
@@ -78,7 +80,13 @@ def test_agent_configs_differ_only_in_identity() -> None:
     a2 = load_config(DEPLOY / "config" / "a2.toml")
     assert a1.vehicle.id != a2.vehicle.id and a1.seed != a2.seed
     assert a1.sensor.seed != a2.sensor.seed
-    assert a1.zenoh == a2.zenoh and a1.mavlink == a2.mavlink and a1.prefix == a2.prefix
+    assert a1.prefix == a2.prefix and a1.security == a2.security
+    assert a1.zenoh.config_file == a2.zenoh.config_file and a1.zenoh.listen != a2.zenoh.listen
+    # each its own autopilot (sysid pin, MAVLink signing key), the rest alike
+    assert (a1.mavlink.sysid, a2.mavlink.sysid) == (1, 2)
+    assert a1.mavlink.signing_key_file != a2.mavlink.signing_key_file
+    assert replace(a1.mavlink, sysid=None, signing_key_file=None) == \
+        replace(a2.mavlink, sysid=None, signing_key_file=None)
 
 
 def test_commented_mavlink_alternatives_are_valid_endpoints() -> None:
@@ -115,19 +123,33 @@ def test_zenoh_configs_load(path: Path) -> None:
     assert make_config({"config_file": str(path)}) is not None
     mode = json.loads(conf.get_json("mode"))
     assert mode in ("peer", "router")
-    listen = json.loads(conf.get_json("listen/endpoints"))
-    assert listen and all(e.endswith(":7447") for e in listen)
+    # each host listens on its own address (its vehicle config / --listen), never 0.0.0.0
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    assert not re.search(r"/(0\.0\.0\.0|\[::\]):", path.read_text())
     if path.name != "peer-multicast.json5":
         connect = json.loads(conf.get_json("connect/endpoints"))
+        assert all(e.startswith("tls/") and e.endswith(":7447") for e in connect)
         hosts = {e.split("/")[1].rsplit(":", 1)[0] for e in connect}
         expected = set(REFERENCE.values()) - ({REFERENCE["base"]} if mode == "router" else set())
         assert hosts == expected, "every fleet member's reference address"
         assert not json.loads(conf.get_json("scouting/multicast/enabled"))
     else:
         assert json.loads(conf.get_json("scouting/multicast/enabled"))
-    if "tls" in path.name:
-        assert all(e.startswith("tls/") for e in listen)
-        assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    # secure and bounded by default (docs/security.md)
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == \
+        ZENOH_RX_MAX_MESSAGE_SIZE
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+
+
+@pytest.mark.parametrize("name", ["a1", "a2", "t"])
+def test_vehicle_configs_are_secure_by_default(name: str) -> None:
+    cfg = load_config(DEPLOY / "config" / f"{name}.toml")
+    assert not cfg.security.insecure and cfg.security.keys_dir == Path("/etc/pfleet/keys")
+    assert cfg.mavlink.signing_key_file == Path(f"/etc/pfleet/keys/{name}.mavlink.key")
+    assert cfg.mavlink.sysid == {"a1": 1, "a2": 2, "t": 10}[name]
+    assert cfg.zenoh.listen == (f"tls/{REFERENCE[name]}:7447",)
+    assert not re.search(r"0\.0\.0\.0:", (DEPLOY / "config" / f"{name}.toml").read_text())
 
 
 @pytest.mark.parametrize("name", UNITS)

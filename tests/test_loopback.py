@@ -61,13 +61,26 @@ def test_schedule_option() -> None:
             parse_schedule(bad, ["a1", "a2"])
 
 
+def test_insecure_plan_is_plain_tcp_and_says_so(tmp_path: Path) -> None:
+    m = with_agents(sim.missions.load(1), 2)
+    fleet = plan(m, tmp_path, seed=5, particles=700, view="none", duration=10.0, insecure=True)
+    assert all(e.startswith("tcp/127.0.0.1:") for e in fleet.endpoints.values())
+    assert not (tmp_path / "keys").exists()
+    assert "--insecure" in next(p for p in fleet.procs if p.name == "base").argv
+    cfg = load_config(tmp_path / "config" / "a1.toml")
+    assert cfg.security.insecure
+
+
 def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
     m = with_agents(sim.missions.load(3), 4)
     fleet = plan(m, tmp_path, seed=5, particles=700, view="none", duration=10.0)
     names = [p.name for p in fleet.procs]
     assert names.count("base") == 1 and sum(n.startswith("sim-") for n in names) == 5
     assert len(set(fleet.endpoints.values())) == 6  # one port per process
-    assert all(e.startswith("tcp/127.0.0.1:") for e in fleet.endpoints.values())
+    # secure by default: mutual TLS with a throwaway fleet CA in the run dir
+    assert all(e.startswith("tls/127.0.0.1:") for e in fleet.endpoints.values())
+    assert (tmp_path / "keys" / "roster.json").exists() and fleet.keys == tmp_path / "keys"
+    assert "--keys" in next(p for p in fleet.procs if p.name == "base").argv
     # the mission copy is the fleet actually run (K = 4, default layout, particles)
     again = load_mission(tmp_path / "mission.toml")
     assert again == fleet.mission and again.vehicles == m.vehicles
@@ -77,13 +90,14 @@ def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
         data = tomllib.loads(path.read_text())
         # exactly the field form: the vehicle only, no mission settings
         assert set(data) <= {"seed", "run_dir", "mission_cache", "vehicle", "mavlink", "zenoh",
-                             "mesh", "sensor"}
+                             "mesh", "sensor", "security"}
         cfg = load_config(path)
         assert cfg.deprecations == ()
         assert cfg.vehicle.id == v.id and cfg.vehicle.role == v.role
         assert not cfg.zenoh.multicast_scouting and len(cfg.zenoh.connect) == 5
         assert cfg.mission_cache_path == tmp_path / "cache" / f"{v.id}.mission"
         ap = applied(cfg, again)  # and it can run the mission the base station sends
+        assert cfg.security.keys_dir == tmp_path / "keys" and not cfg.security.insecure
         if v.role == "agent":
             assert [f.name for f in ap.filters] == ["pf", "pf-spread", "bayes"]
             assert ap.filter("pf").params["M"] == 700
@@ -171,6 +185,8 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
     assert s["outcome"] == "done" and s["crashed"] == []
     assert len(s["rows"]) == 6
     assert "RMSE m" in p.stdout and "a2     pf-spread" in p.stdout
+    assert f"figure: {run / 'run.png'}" in p.stdout  # the run's picture (run_figure)
+    assert (run / "run.png").read_bytes()[:4] == b"\x89PNG"
 
     windows = _windows(run)
     assert len(windows) == 1 and windows[0][1] - windows[0][0] == pytest.approx(10.0, abs=0.2)

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from agent.clitools import add_log_level, setup_logging
 from basestation.cli_common import (
     add_security_args,
     add_zenoh_args,
@@ -57,6 +58,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "ws://HOST:PORT in Foxglove), e.g. 127.0.0.1:8767")
     add_zenoh_args(p)
     add_security_args(p, default_id="view")
+    add_log_level(p)
     return p.parse_args(argv)
 
 
@@ -118,8 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from protocol.inbox import Inbox
     from protocol.mesh import Mesh
 
-    logging.basicConfig(stream=sys.stderr, level=logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(args.log_level)
     mission = None
     path = args.mission or (str(Path(args.run_dir) / "mission.toml") if args.run_dir else None)
     if path is not None:

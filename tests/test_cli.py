@@ -37,7 +37,7 @@ def test_each_command_has_main_and_help(name):
 
 
 LONG_RUNNING = ("agent", "base", "dropout", "evaluate", "generate", "loopback", "preflight",
-                "replay", "vehicle-sim")
+                "replay", "vehicle-sim", "view")
 
 
 def test_version_and_log_level_everywhere(capsys):

@@ -25,6 +25,9 @@ topic                                  message             core call
 ``local/{self}/mission``               Mission             ``on_mission(t, id, version,
                                                            document)`` (from the mesh or,
                                                            at start, the on-disk cache)
+``local/{self}/pose``                  {"stale": bool}     ``set_pose_stale(stale)`` (when
+                                                           the autopilot link goes stale
+                                                           or fresh, agent/lostlink.py)
 ``local/{self}/step``                  {"t_ns": ns}        ``step(t)``
 =====================================  ==================  ================================
 
@@ -60,6 +63,7 @@ from protocol.topics import (
     LOCAL_MISSION,
     LOCAL_MISSION_APPLIED,
     LOCAL_OWN_STATE,
+    LOCAL_POSE,
     LOCAL_REJECT,
     LOCAL_STEP,
     LOCAL_STEP_OUT,
@@ -68,8 +72,9 @@ from protocol.topics import (
 
 #: Local topics (``local/{vehicle}/{name}``) are defined once, in :mod:`protocol.topics`.
 __all__ = ["LOCAL_BEARING", "LOCAL_DROP", "LOCAL_DROPOUT", "LOCAL_MISSION",
-           "LOCAL_MISSION_APPLIED", "LOCAL_OWN_STATE", "LOCAL_REJECT", "LOCAL_STEP",
-           "LOCAL_STEP_OUT", "Fed", "consensus_payload", "feed", "feed_local", "local_topic"]
+           "LOCAL_MISSION_APPLIED", "LOCAL_OWN_STATE", "LOCAL_POSE", "LOCAL_REJECT",
+           "LOCAL_STEP", "LOCAL_STEP_OUT", "Fed", "consensus_payload", "feed", "feed_local",
+           "local_topic"]
 
 
 @dataclass(frozen=True)
@@ -138,4 +143,7 @@ def feed_local(core: AgentCore, name: str, value: Any, t: float) -> Any:
         return None
     if name == LOCAL_MISSION and isinstance(value, Mission):
         return core.on_mission(t, value.mission_id, value.version, value.document)
+    if name == LOCAL_POSE:
+        core.set_pose_stale(bool(value["stale"]))
+        return None
     return None

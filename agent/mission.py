@@ -143,6 +143,8 @@ class Mission:
     dropouts: tuple[LinkSpec, ...] = ()  # protocol.linkspec; start and duration always set
     prefix: str = "pfleet"
     max_speed: float = DEFAULT_MAX_SPEED  # m/s; the vehicles refuse faster commands
+    #: ``[lost_link]``: what a vehicle does when it hears nobody for after_s (agent/lostlink.py)
+    lost_link: tuple[float, str] = (30.0, "station_keep")
 
     @property
     def frame(self) -> LocalFrame:
@@ -293,7 +295,8 @@ def parse(text: str, *, source: str = "<mission>") -> Mission:
 def from_dict(data: dict[str, Any]) -> Mission:
     """Validate an already-decoded TOML document."""
     root = _At(data, "")
-    root.unknown({"mission", "datum", "area", "vehicles", "agents", "dropout", "mesh"})
+    root.unknown({"mission", "datum", "area", "vehicles", "agents", "dropout", "mesh",
+                  "lost_link"})
 
     meta = root.get("mission") or _At({}, "mission")
     meta.unknown({"name", "description", "duration", "max_speed"})
@@ -341,7 +344,19 @@ def from_dict(data: dict[str, Any]) -> Mission:
         dropouts=dropouts,
         prefix=prefix,
         max_speed=max_speed,
+        lost_link=_lost_link(root.get("lost_link")),
     )
+
+
+def _lost_link(t: _At | None) -> tuple[float, str]:
+    """``[lost_link] after_s = 30.0, action = "station_keep" | "continue"``."""
+    if t is None:
+        return (30.0, "station_keep")
+    t.unknown({"after_s", "action"})
+    after = _opt_num(t, "after_s", 30.0, lo=0.0, lo_open=True)
+    at = t.get("action")
+    action = at.string(("station_keep", "continue")) if at is not None else "station_keep"
+    return (after, action)
 
 
 def _check_speeds(vehicles: tuple[Vehicle, ...], max_speed: float) -> None:
@@ -711,6 +726,7 @@ def to_document(m: Mission) -> dict[str, Any]:
         "area": {"xmin": m.area.xmin, "ymin": m.area.ymin, "xmax": m.area.xmax,
                  "ymax": m.area.ymax},
         "mesh": {"prefix": m.prefix},
+        "lost_link": {"after_s": m.lost_link[0], "action": m.lost_link[1]},
         "agents": {
             "step_hz": a.step_hz, "gossip_hz": a.gossip_hz, "subset_size": a.subset_size,
             "sigma_deg": a.sigma_deg, "bearing_hz": a.bearing_hz, "state_hz": a.state_hz,

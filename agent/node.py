@@ -14,13 +14,20 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
   then publishes and records bearings, estimates and due gossip; a step that starts
   more than one period late counts as an overrun (the schedule re-anchors);
 * every ``1 / state_rate_hz``: publishes the vehicle's state (the target's is the ground
-  truth); every ``1 / health_rate_hz``: a Health message.
+  truth); every ``1 / health_rate_hz``: a Health message; every second: the lost-link
+  watch (:mod:`agent.lostlink`: base station and peers silent -> the mission's action;
+  a stale autopilot link -> ``core.set_pose_stale``, recorded as ``local/{id}/pose``).
 
 A ``target`` process runs the same loop with a core that never steps (it holds the
-mission): state, commands, health. Rates and the datum are the applied mission's;
-until there is one the agent steps (not ready) at 10 Hz, publishes state (east/north
-0, lat/lon true) and health, refuses vehicle commands and waits.
-Times are Unix nanoseconds from one ``time.time_ns()`` read per event; the core gets
+mission): state, commands, health. Rates and the datum are the applied mission's (the
+timers are re-timed when one applies); until there is one the agent steps (not ready)
+at 10 Hz, publishes state (east/north 0, lat/lon true) at 5 Hz and health at 1 Hz,
+refuses vehicle commands and waits.
+The loop, the publisher cache, counters, rate limiters, the log and shutdown are the
+process shell's (:class:`protocol.shell.Process`); this module is the agent's mail
+handling and periodic work. Times are nanoseconds of the process timeline
+(:meth:`protocol.clock.Clock.now_ns`, one read per event: wall time at start advanced
+by the monotonic clock, so a system-clock step changes nothing); the core gets
 ``t = ns / 1e9`` and the record gets ``ns``, so replay recomputes the same float.
 """
 
@@ -28,7 +35,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
@@ -45,6 +51,7 @@ from agent.feed import (
     LOCAL_BEARING,
     LOCAL_DROP,
     LOCAL_OWN_STATE,
+    LOCAL_POSE,
     LOCAL_REJECT,
     LOCAL_STEP,
     LOCAL_STEP_OUT,
@@ -52,14 +59,13 @@ from agent.feed import (
     local_topic,
 )
 from agent.geo import LocalFrame
+from agent.lostlink import LostLinkWatch, policy_from, roster_from
 from agent.mission import to_document
 from agent.mission_intake import MissionIntake
 from agent.publish import step_messages
 from agent.security import LOCAL_REFUSED, agent_security, command_id
-from protocol.codec import encode
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
 from protocol.keys import Keys
-from protocol.log import LogWriter
 from protocol.messages import (
     Bearing,
     CommandAck,
@@ -73,51 +79,18 @@ from protocol.messages import (
     VehicleState,
 )
 from protocol.peers import PeerWatch
+from protocol.shell import Process, RateLimiter, Timer
 from protocol.topics import LOCAL_CONFIG, LOCAL_LIVELINESS
 
 log = logging.getLogger("pfleet.agent")
 
-#: Most inbox items handled per loop turn (so a flood cannot starve the step).
-_DRAIN_BATCH = 2000
-#: Rejected payloads: at most one log line per (kind) per this many seconds ...
-_REJECT_LOG_S = 5.0
-#: ... and at most this many ``local/{id}/reject`` records per second.
+#: Rejected payloads: at most one log line per kind per 5 s (the shell's limiter) and
+#: at most this many ``local/{id}/reject`` records per second.
 _REJECT_RECORDS_PER_S = 5
 #: distinct senders counted per link (``link.<sender>.ok|lost``); bounds the Health map
 _LINK_SENDERS_MAX = 64
-
-
-class RateLimiter:
-    """At most one event per key per ``interval`` seconds; counts the suppressed ones."""
-
-    def __init__(self, interval: float) -> None:
-        self.interval = interval
-        self._last: dict[str, float] = {}
-        self.suppressed: dict[str, int] = {}
-
-    def allow(self, key: str, now: float) -> bool:
-        last = self._last.get(key)
-        if last is not None and now - last < self.interval:
-            self.suppressed[key] = self.suppressed.get(key, 0) + 1
-            return False
-        self._last[key] = now
-        return True
-
-
-class Counters:
-    """Plain named counters (main thread only)."""
-
-    def __init__(self) -> None:
-        self._c: dict[str, int] = {}
-
-    def inc(self, name: str, n: int = 1) -> None:
-        self._c[name] = self._c.get(name, 0) + n
-
-    def get(self, name: str) -> int:
-        return self._c.get(name, 0)
-
-    def snapshot(self) -> dict[str, int]:
-        return dict(self._c)
+#: command id prefix of the vehicle's own lost-link action (agent/lostlink.py)
+_LOST_LINK_ID = "lostlink."
 
 
 def _kind_of(msg: Message) -> str:
@@ -150,58 +123,54 @@ def vehicle_link(cfg: AgentConfig, frame: LocalFrame | None) -> Any:
     return VehicleLink(m.endpoint, frame, m.sysid, **kwargs)
 
 
-class AgentNode:
+class AgentNode(Process):
     """One vehicle process (agent or target). ``run()`` returns when ``stop`` is set."""
 
-    def __init__(self, cfg: AgentConfig, stop: threading.Event) -> None:
+    def __init__(self, cfg: AgentConfig, stop: threading.Event,
+                 log_policy: dict[str, Any] | None = None) -> None:
+        super().__init__(cfg.vehicle.id, cfg.vehicle.role, stop,
+                         inbox=Inbox(maxlen=10_000, keep_rejected=True), logger=log)
         self.cfg = cfg
         self.id = cfg.vehicle.id
-        self.role = cfg.vehicle.role
-        self.stop = stop
         self.keys = Keys(cfg.prefix)
         self.frame: LocalFrame | None = None  # the applied mission's datum
         self.core = AgentCore(cfg)
         self.security = agent_security(cfg)
         self.bounds: Bounds | None = None  # the applied mission's (agent.bounds)
-        self.counters = Counters()
         self.missions = MissionIntake(self.core, self._record, self._ack, self.counters.inc)
-        self.inbox = Inbox(maxlen=10_000, keep_rejected=True)
-        self.overruns = 0
-        self._reject_log = RateLimiter(_REJECT_LOG_S)
-        self._reject_records: list[float] = []
-        self._pubs: dict[str, Any] = {}
+        self.log_policy = dict(log_policy or {})
+        self._reject_records = RateLimiter(1.0, burst=_REJECT_RECORDS_PER_S)
         self._link_cmds: dict[str, tuple[bool, str]] = {}
         self._link_senders: set[str] = set()
-        self._log: LogWriter | None = None
-        self._mesh: Any = None
         self._vehicle: Any = None
         self._runner: CommandRunner | None = None
         self._sensor: RealSensor | None = None
         self._last_state: Any = None
         self.peers = PeerWatch(self.id, self.keys, lambda name, data, t_ns: self._record(
             local_topic(self.id, name), data, t_ns))
+        self._step_timer: Timer | None = None
+        #: step, state and health timers (re-timed when a mission applies, :meth:`_retime`)
+        self._rate_timers: tuple[Timer | None, ...] = (None, None, None)
+        self._lost = LostLinkWatch(self.clock.monotonic())
+        self._lost_tick = self.clock.monotonic()
+        #: vehicle ids of the mission (None until a mission arrives: everyone)
+        self._roster: frozenset[str] | None = None
+        self._pose_stale = False
+
+    @property
+    def overruns(self) -> int:
+        """Filter steps that started more than one period late."""
+        return self._step_timer.overruns if self._step_timer is not None else 0
 
     # ------------------------------------------------------------------ plumbing
     def _record(self, topic: str, payload: Message | bytes | dict, t_ns: int,
                 arrived_ns: int | None = None) -> None:
         """Log one record at ``t_ns`` (what the core got); a received message also keeps
         its arrival time (Zenoh callback) as the record's publish time."""
-        if self._log is not None:
-            self._log.write(topic, payload, log_time_ns=t_ns, publish_time_ns=arrived_ns)
+        self.record(topic, payload, t_ns, publish_ns=arrived_ns)
 
     def _publish(self, key: str, msg: Message, t_ns: int, command: bool = False) -> None:
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = self._mesh.publisher(key, command=command)
-        data = encode(msg)
-        try:
-            pub.put(data)
-            self.counters.inc(f"sent.{_kind_of(msg)}")
-        except Exception as e:  # a publish failure is counted, never fatal
-            self.counters.inc(f"send_failed.{_kind_of(msg)}")
-            if self._reject_log.allow("publish", t_ns / 1e9):
-                log.warning("publish on %s failed: %s", key, e)
-        self._record(key, data, t_ns)
+        self.publish(key, msg, t_ns, command=command, kind=_kind_of(msg))
 
     def _ack(self, command_id: str, ok: bool, detail: str, t_ns: int, reason: str = "") -> None:
         ack = CommandAck(command_id, self.id, ok, detail[:4000], reason=reason)
@@ -217,8 +186,8 @@ class AgentNode:
         self._record(local_topic(self.id, LOCAL_REFUSED), {
             "key": item.key, "type": msg.TYPE, "reason": reason,
             "issuer": getattr(msg, "issuer", "")}, t_ns)
-        if self._reject_log.allow(f"refused.{reason}", t_ns / 1e9):
-            log.warning("refused %s on %s: %s", msg.TYPE, item.key, reason)
+        self.limiter.log(log, f"refused.{reason}", logging.WARNING, "refused %s on %s: %s",
+                         msg.TYPE, item.key, reason)
         self._ack(command_id(msg), False, f"refused: {reason}", t_ns, reason)
         return True
 
@@ -226,20 +195,18 @@ class AgentNode:
     def _reject(self, item: Received, t_ns: int) -> None:
         info = self.keys.parse(item.key)
         kind = info.kind if info is not None else "unknown"
-        now = t_ns / 1e9
-        if self._reject_log.allow(kind, now):
-            n = self._reject_log.suppressed.pop(kind, 0)
-            more = f" (+{n} more since last report)" if n else ""
-            log.warning("rejected %s on %.120s: %.200s%s", kind, item.key, item.error, more)
-        self._reject_records = [x for x in self._reject_records if now - x < 1.0]
-        if len(self._reject_records) < _REJECT_RECORDS_PER_S:
-            self._reject_records.append(now)
+        self.limiter.log(log, f"reject.{kind}", logging.WARNING, "rejected %s on %.120s: %.200s",
+                         kind, item.key, item.error)
+        if self._reject_records.allow("reject"):
             self._record(local_topic(self.id, LOCAL_REJECT), {
                 "key": item.key[:256], "kind": kind, "error": (item.error or "")[:300],
                 "size": len(item.payload)}, t_ns)
 
+    def on_mail(self, item: Received | LivelinessEvent | TransportChange) -> None:
+        self._handle(item)
+
     def _handle(self, item: Received | LivelinessEvent | TransportChange) -> None:
-        t_ns = time.time_ns()
+        t_ns = self.clock.now_ns()
         t = t_ns / 1e9
         self.peers.on_item(item, t_ns)  # real outages: silence, liveliness, transports
         if isinstance(item, TransportChange):
@@ -257,6 +224,9 @@ class AgentNode:
                 return
             if self._refused(item, msg, t_ns):
                 return
+        self._lost.heard(self.clock.monotonic())  # a valid message from another process
+        if isinstance(msg, Health):
+            return  # peers' health: liveness only (agent/lostlink.py)
         if isinstance(msg, VehicleCommand):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self._vehicle_command(msg, t_ns)
@@ -272,6 +242,11 @@ class AgentNode:
             return
         if not self.cfg.is_agent:
             return  # a target consumes nothing else
+        if self._roster is not None:
+            info = self.keys.parse(item.key)
+            if info is None or info.owner not in self._roster:
+                self.counters.inc("refused.not_in_roster")  # before it can grow a table
+                return
         self._record(item.key, item.payload, t_ns, item.recv_time_ns)
         fed = feed(self.core, self.keys, item.key, msg, t)
         if fed.verdict is not None:
@@ -286,11 +261,17 @@ class AgentNode:
                     "kind": kind}, t_ns)
 
     def _use_frame(self) -> None:
-        """The applied mission's datum becomes the frame of the vehicle link and commands."""
+        """The applied mission takes over: its datum becomes the frame of the vehicle link
+        and commands, its bounds, lost-link policy and roster (ids outside it refused)
+        hold, and the timers take its rates."""
         ap = self.core.applied
         if ap is not None and self._vehicle is not None and self._runner is not None:
             self.frame = self._vehicle.frame = self._runner.frame = ap.frame
-            self.bounds = bounds_for(ap.area, to_document(ap.mission))
+            doc = to_document(ap.mission)
+            self.bounds = bounds_for(ap.area, doc)
+            self._lost.policy = policy_from(doc)
+            self._roster = roster_from(doc)
+            self._retime()
             log.info("running mission %s v%d", ap.mission_id, ap.version)
 
     def _count_link(self, sender: str | None, accepted: bool) -> None:
@@ -320,7 +301,8 @@ class AgentNode:
         assert self._runner is not None
         earlier = self._runner.submit(cmd)
         if earlier is not None:
-            self.counters.inc("commands.duplicate")
+            self.counters.inc("commands.refused_backlog" if earlier[1].startswith("backlog")
+                              else "commands.duplicate")
             self._ack(cmd.command_id, earlier[0], earlier[1], t_ns)
 
     def _link_command(self, item: Received, msg: LinkCommand, t_ns: int) -> None:
@@ -350,7 +332,12 @@ class AgentNode:
             except Exception:
                 return
             self.counters.inc("commands.ok" if ok else "commands.failed")
-            self._ack(cmd.command_id, ok, detail, time.time_ns())
+            if cmd.command_id.startswith(_LOST_LINK_ID):
+                continue  # our own lost-link action: nobody to acknowledge to
+            self._ack(cmd.command_id, ok, detail, self.clock.now_ns())
+
+    def on_poll(self) -> None:
+        self._command_results()
 
     # ------------------------------------------------------------------ periodic work
     def _own_state_msg(self, t_ns: int) -> VehicleState | None:
@@ -364,9 +351,41 @@ class AgentNode:
             mode=str(st.mode)[:32], armed=bool(st.armed),
         )
 
+    def _lost_link(self, t_ns: int) -> None:
+        """Once per silence of the base station and every peer: the mission's action."""
+        mono = self.clock.monotonic()
+        if mono - self._lost_tick > 2.5:  # this process itself was stopped: not a silence
+            self._lost.heard(mono)
+        self._lost_tick = mono
+        action = self._lost.check(mono)
+        if action is None:
+            return
+        self.counters.inc("lost_link.events")
+        self._record(local_topic(self.id, "lost_link"), {
+            "action": action, "after_s": self._lost.policy.after_s}, t_ns)
+        log.warning("%s %s: nobody heard for %.0f s: %s", self.role, self.id,
+                    self._lost.policy.after_s, action)
+        if action == "station_keep" and self._runner is not None:
+            self._runner.forget_done()  # the base station's re-send resumes the plan
+            self._runner.submit(VehicleCommand(f"{_LOST_LINK_ID}{self._lost.events}", self.id,
+                                               "station_keep", {}))
+
+    def _set_pose_stale(self, stale: bool, t_ns: int) -> None:
+        """The autopilot link went stale or fresh: recorded (a core input) and applied."""
+        if stale == self._pose_stale or not self.cfg.is_agent:
+            return
+        self._pose_stale = stale
+        self.counters.inc("autopilot.stale_events" if stale else "autopilot.fresh_events")
+        self._record(local_topic(self.id, LOCAL_POSE), {"stale": stale}, t_ns)
+        self.core.set_pose_stale(stale)
+        if stale:
+            log.warning("%s %s: autopilot link stale: bearings not used, filters predict",
+                        self.role, self.id)
+
     def _step(self, t_ns: int) -> None:
         t = t_ns / 1e9
         own = self._own_state_msg(t_ns)
+        self._set_pose_stale(own is not None and own.stale, t_ns)
         if own is not None and not own.stale:
             self._record(local_topic(self.id, LOCAL_OWN_STATE), own, t_ns)
             self.core.on_own_state(t, np.array([own.east, own.north]), own.heading)
@@ -388,7 +407,7 @@ class AgentNode:
 
     def _poll_sensor(self, t_ns: int, link_ok: bool) -> None:
         """A real sensor's readings, aligned to their own time, recorded and fed."""
-        assert self._sensor is not None and self.core is not None
+        assert self._sensor is not None
         for a in self._sensor.poll(t_ns / 1e9, link_ok):
             b = Bearing(self.id, a.t, a.bearing, a.sigma, float(a.pos[0]), float(a.pos[1]),
                         a.relative, a.heading)
@@ -401,9 +420,9 @@ class AgentNode:
     def _record_step(self, out: StepOutput, t_ns: int) -> None:
         for r in out.rejected:
             self.counters.inc("consensus.rejected")
-            if self._reject_log.allow(f"estimator.{r.filter}", t_ns / 1e9):
-                log.warning("filter %s refused consensus from %s: %s", r.filter, r.sender,
-                            r.reason)
+            self.limiter.log(log, f"estimator.{r.filter}", logging.WARNING,
+                             "filter %s refused consensus from %s: %s", r.filter, r.sender,
+                             r.reason)
         applied = {f.name: list(f.consensus_applied) for f in out.filters if f.consensus_applied}
         for senders in applied.values():
             self.counters.inc("consensus.applied", len(senders))
@@ -415,19 +434,21 @@ class AgentNode:
             "rejected": [[r.filter, r.sender, r.reason] for r in out.rejected],
         }, t_ns)
 
+    def _state(self, t_ns: int) -> None:
+        own = self._own_state_msg(t_ns)
+        if own is not None:
+            self._publish(self.keys.state(self.id), own, t_ns)
+
     def _health(self, t_ns: int) -> None:
-        c = self.counters.snapshot()
-        for k, v in self.inbox.counters().items():
-            c[f"inbox.{k}"] = v
+        c = self.health_counters()
         for k, v in self._vehicle.counters_snapshot().items():
             if isinstance(v, int) and v >= 0:
                 c[f"mavlink.{k}"] = v
-        if self._log is not None:
-            c["log.records"] = self._log.count
         if self.cfg.is_agent:
             c["linkemu.queued"] = self.core.links.queued
+            c["bearings.unused_stale_pose"] = self.core.bearings_unused
         st = self._vehicle.state()
-        age = None if st is None else max(0.0, time.monotonic() - st.position_time)
+        age = None if st is None else max(0.0, self.clock.monotonic() - st.position_time)
         filters = self.core.filter_health(t_ns / 1e9)
         sensor = {}
         if self._sensor is not None:
@@ -437,101 +458,75 @@ class AgentNode:
         c.update(peer_counters)
         msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters,
                      sensor=sensor, peers=peers, insecure=self.security.insecure,
-                     mission=describe(self.core.applied))
+                     mission=describe(self.core.applied), status=self.health_status())
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
+    def health_status(self) -> dict[str, str]:
+        out = super().health_status()
+        lost = self._lost.status(self.clock.monotonic())
+        if lost:
+            out["links"] = lost
+        if self._pose_stale:
+            out["autopilot"] = "autopilot link stale: bearings not used, filters only predict"
+        return out
+
     def _subscribe(self) -> None:
         k = self.keys
         for key in k.commands_for(self.id):
-            self._mesh.subscribe(key, self.inbox)
+            self.mesh.subscribe(key, self.inbox)
+        self.mesh.subscribe(k.health(), self.inbox)  # liveness of base and peers
         if self.cfg.is_agent:
-            self._mesh.subscribe(k.state(), self.inbox)
-            self._mesh.subscribe(k.particles(), self.inbox)
-            self._mesh.subscribe(k.tiles(), self.inbox)
+            self.mesh.subscribe(k.state(), self.inbox)
+            self.mesh.subscribe(k.particles(), self.inbox)
+            self.mesh.subscribe(k.tiles(), self.inbox)
 
-    def _open(self, stack: ExitStack) -> None:
-        from protocol.mesh import Mesh
-
+    def on_open(self, stack: ExitStack) -> None:
         cfg = self.cfg
-        run_dir = Path(cfg.run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
         meta = {"vehicle": self.id, "role": self.role, "seed": str(cfg.seed),
                 "prefix": cfg.prefix, "config": repr(cfg)[:4000]}
-        self._log = stack.enter_context(LogWriter(run_dir / f"{self.id}.mcap", metadata=meta))
-        self._record(local_topic(self.id, LOCAL_CONFIG), core_document(cfg), time.time_ns())
-        self._mesh = stack.enter_context(Mesh(self.security.zenoh_config(zenoh_spec(cfg)),
-                                              self.keys))
+        self.open_log(stack, Path(cfg.run_dir) / f"{self.id}.mcap", meta, **self.log_policy)
+        self._record(local_topic(self.id, LOCAL_CONFIG), core_document(cfg),
+                     self.clock.now_ns())
+        self.open_mesh(stack, self.security.zenoh_config(zenoh_spec(cfg)), self.keys)
         self._vehicle = vehicle_link(cfg, self.frame)
         self._vehicle.start(wait=False)
         stack.callback(self._vehicle.close)
         self._runner = CommandRunner(self._vehicle, self.frame)
         stack.callback(self._runner.close)
-        self.missions.start(time.time_ns())
+        self.missions.start(self.clock.now_ns())
         self._use_frame()  # a target's cached mission applies at once
         if cfg.is_agent and cfg.sensor.kind in ("driver", "krakensdr", "net"):
             # the pose history is sized for the default 10 Hz step (a mission may differ)
             self._sensor = RealSensor(cfg.sensor)
             stack.callback(self._sensor.close)
         self._subscribe()
-        self._mesh.watch_liveliness(self.keys.liveliness(), self.inbox)
-        self._mesh.watch_transports(self.inbox)
-        self._mesh.declare_token(self.keys.liveliness(self.id, self.role))
+        self.mesh.watch_liveliness(self.keys.liveliness(), self.inbox)
+        self.mesh.watch_transports(self.inbox)
+        self.mesh.declare_token(self.keys.liveliness(self.id, self.role))
+        step_s, state_s, health_s = self._rates_s()
+        if cfg.is_agent:
+            self._step_timer = self.every(step_s, self._step, "step")
+        self._rate_timers = (self._step_timer, self.every(state_s, self._state, "state"),
+                             self.every(health_s, self._health, "health", first_s=health_s))
+        self.every(1.0, self._lost_link, "lost_link", first_s=1.0)
 
-    def run(self) -> int:
-        """Open everything, loop until ``stop`` is set, close everything (in reverse)."""
-        with ExitStack() as stack:
-            self._open(stack)
-            log.info("%s %s up: prefix %s, log %s", self.role, self.id, self.cfg.prefix,
-                     self._log.path if self._log else None)
-            self._loop()
-            log.info("%s %s stopping", self.role, self.id)
-        return 0
+    def on_started(self) -> None:
+        log.info("%s %s up: prefix %s, log %s", self.role, self.id, self.cfg.prefix,
+                 self.log.path if self.log else "NONE (" + str(self.log_status) + ")")
 
-    def _guarded(self, what: str, fn: Any, arg: Any) -> None:
-        """Run one unit of work; an unexpected error is counted and logged, never fatal."""
-        try:
-            fn(arg)
-        except Exception:
-            self.counters.inc(f"errors.{what}")
-            if self._reject_log.allow(f"error.{what}", time.monotonic()):
-                log.exception("unexpected error in %s (counted as errors.%s)", what, what)
-
-    def _rates_ns(self) -> tuple[int, int, int]:
+    def _rates_s(self) -> tuple[float, float, float]:
         """Step, state and health periods of the applied mission (10, 5, 1 Hz before)."""
         ap = self.core.applied
         hz = (10.0, 5.0, 1.0) if ap is None else (
             ap.step_rate_hz, ap.state_rate_hz, ap.health_rate_hz)
-        return tuple(int(round(1e9 / x)) for x in hz)  # type: ignore[return-value]
+        return (1.0 / hz[0], 1.0 / hz[1], 1.0 / hz[2])
 
-    def _loop(self) -> None:
-        step_ns, state_ns, health_ns = self._rates_ns()
-        now = time.time_ns()
-        next_step, next_state, next_health = now, now, now + health_ns
-        while not self.stop.is_set():
-            step_ns, state_ns, health_ns = self._rates_ns()
-            for item in self.inbox.drain(_DRAIN_BATCH):
-                self._guarded("handle", self._handle, item)
-            self._command_results()
-            now = time.time_ns()
-            if self.cfg.is_agent and now >= next_step:
-                if now - next_step > step_ns:
-                    self.overruns += 1
-                    next_step = now
-                self._guarded("step", self._step, now)
-                next_step += step_ns
-            now = time.time_ns()
-            if now >= next_state:
-                own = self._own_state_msg(now)
-                if own is not None:
-                    self._publish(self.keys.state(self.id), own, now)
-                next_state = max(next_state + state_ns, now)
-            if now >= next_health:
-                self._health(now)
-                next_health = max(next_health + health_ns, now)
-            deadline = min(next_state, next_health)
-            if self.cfg.is_agent:
-                deadline = min(deadline, next_step)
-            wait = (deadline - time.time_ns()) / 1e9
-            if wait > 0:
-                self.inbox.wait(min(wait, 0.1))
+    def _retime(self) -> None:
+        """The timers take the applied mission's rates (from their next firing on)."""
+        for timer, period_s in zip(self._rate_timers, self._rates_s(), strict=True):
+            if timer is not None:
+                timer.period_ns = max(1, int(round(period_s * 1e9)))
+
+    def on_stopping(self) -> None:
+        log.info("%s %s stopping", self.role, self.id)

@@ -11,6 +11,7 @@ name                direction    payload
 ``bearing``         input        Bearing of a real DoA driver
 ``dropout``         input        ``{"active": bool}``
 ``mission``         input        Mission handed to the core (mesh or on-disk cache)
+``pose``            input        ``{"stale": bool}`` the autopilot link went stale / fresh
 ``step``            input        ``{"t_ns": ns}``
 ``step_out``        output       index, released, applied, dropout, rejected per step
 ``drop``            output       ``{"sender", "filter", "reason", "kind"}`` refused gossip
@@ -19,6 +20,8 @@ name                direction    payload
 ``liveliness``      output       ``{"key", "alive"}``
 ``peer``            output       a real outage seen by ``protocol/peers.py`` (its names)
 ``transport``       output       a Zenoh session opened / closed (``protocol/peers.py``)
+``lost_link``       output       the lost-link action started / ended (``agent/lostlink.py``)
+``refused``         output       a command or message refused (``agent/security.py``)
 ``config``          (replay)     what the core runs with of the vehicle config, at start
                                  (``agent.config.core_document``)
 ==================  ===========  =====================================================
@@ -34,6 +37,7 @@ LOCAL_OWN_STATE = "own_state"
 LOCAL_BEARING = "bearing"
 LOCAL_DROPOUT = "dropout"
 LOCAL_MISSION = "mission"
+LOCAL_POSE = "pose"
 LOCAL_STEP_OUT = "step_out"
 LOCAL_DROP = "drop"
 LOCAL_REJECT = "reject"

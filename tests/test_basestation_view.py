@@ -104,6 +104,18 @@ def test_render_flags_a_vehicle_running_another_mission_version() -> None:
     assert "mission1 v7" in lines[0] and "!! OTHER MISSION: a2, t" in lines[0]
     rows = {x.split()[0]: x.split()[2] if x.split()[2] != "!!" else " ".join(x.split()[2:4])
             for x in lines if x.split() and x.split()[0] in ("a1", "a2", "t", "base")
-            and ("agent" in x or "target" in x or " base " in x) and "s" in x.split()[-1]}
+            and ("agent" in x or "target" in x or " base " in x) and "s" in x.split()[-2]}
     assert rows["a1"] == "v7" and rows["a2"] == "!! v6" and rows["t"] == "!! none"
     assert rows["base"] == "-"
+def test_render_shows_log_loss_and_why_a_process_is_degraded() -> None:
+    from protocol import Health
+
+    m = Monitor(target="t")
+    m.on_message("pfleet/a1/health", Health("a1", "agent", 1.0, {"log.lost": 443},
+                                            status={"log": "log writes failing (full)"}), 1.0)
+    m.on_message("pfleet/a2/health", Health("a2", "agent", 1.0, {"log.disabled": 1}), 1.0)
+    text = render(ViewInput(m, 1.5, "m", 1.0, (("a1", "agent"), ("a2", "agent")), {}, ()))
+    a1 = [x for x in text.splitlines() if x.startswith("a1 ") and " agent " in x][-1]
+    a2 = [x for x in text.splitlines() if x.startswith("a2 ") and " agent " in x][-1]
+    assert a1.split()[-1] == "443" and a2.split()[-1] == "LOG"
+    assert "!! a1 log: log writes failing (full)" in text

@@ -23,8 +23,11 @@ from pathlib import Path
 
 import pytest
 
+from agent.config import load_config
+from agent.mission_cache import store
 from tests.netns_lab import NetnsLab, unavailable_reason
 from tests.test_agent_live import _config as _live_config
+from tests.test_agent_live import _mission
 
 pytestmark = pytest.mark.integration
 
@@ -87,6 +90,9 @@ def test_router_restart_the_agents_reconnect_and_gossip_again(tmp_path: Path) ->
             for i, vid in enumerate(("a1", "a2")):
                 run = tmp_path / vid
                 (tmp_path / f"{vid}.toml").write_text(_config(vid, router, run))
+                # no base station here: each agent starts from test_agent_live's mission,
+                # cached on disk (the agents gossip only under a mission)
+                store(load_config(tmp_path / f"{vid}.toml").mission_cache_path, _mission(1))
                 start(f"sim-{vid}", vid, ["-m", "pfleet_cli", "vehicle-sim", "--id", vid,
                                           "--mavlink", "udpin:127.0.0.1:14550",
                                           "--lat", "41.73", "--lon", f"{-71.32 + 0.0005 * i}"])

@@ -3,15 +3,16 @@
 A VehicleCommand that passed authentication must also stay inside the mission:
 
 * every speed (``speed``, each of ``speeds``) in (0, max speed]; the max speed is the
-  mission document's ``mission.max_speed`` if it carries one (the mission schema has no
-  such key yet), else :data:`DEFAULT_MAX_SPEED`;
+  mission's ``[mission] max_speed`` (:mod:`agent.mission`; default
+  :data:`DEFAULT_MAX_SPEED`, and no plan of the mission may be faster);
 * every point (goto, station_keep, waypoints; local east/north or global lat/lon turned
-  local with the vehicle's datum) inside the **geofence**: the mission's search area
-  (``area``, the agent config's ``[area]`` until a mission arrives) grown by
-  :data:`GEOFENCE_MARGIN_M` on every side;
+  local with the mission's datum) inside the **geofence**: the mission's search area
+  (``area``) grown by :data:`GEOFENCE_MARGIN_M` on every side;
 * ``radius`` and ``accept_radius`` in [:data:`MIN_RADIUS`, :data:`MAX_RADIUS`] m.
 
-``stop``, ``mode`` and ``arm`` carry no position or speed and always pass.
+``stop``, ``mode`` and ``arm`` carry no position or speed and always pass. Before a
+mission is applied there are no bounds: the vehicle (:mod:`agent.node`) refuses every
+vehicle command then (no datum to place it, no fence).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from typing import Any
 
 #: Metres the geofence extends beyond the mission's area on every side.
 GEOFENCE_MARGIN_M = 25.0
-#: Max speed (m/s) when the mission does not set ``mission.max_speed``.
+#: Max speed (m/s) when the mission does not set ``[mission] max_speed``.
 DEFAULT_MAX_SPEED = 3.0
 MIN_RADIUS = 0.1
 MAX_RADIUS = 100.0

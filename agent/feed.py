@@ -23,6 +23,9 @@ topic                                  message             core call
                                                            time, with the pose aligned to
                                                            it; ``relative`` if set)
 ``local/{self}/dropout``               {"active": bool}    ``set_dropout(active)``
+``local/{self}/mission``               Mission             ``on_mission(t, id, version,
+                                                           document)`` (from the mesh or,
+                                                           at start, the on-disk cache)
 ``local/{self}/pose``                  {"stale": bool}     ``set_pose_stale(stale)`` (when
                                                            the autopilot link goes stale
                                                            or fresh, agent/lostlink.py)
@@ -30,7 +33,10 @@ topic                                  message             core call
 =====================================  ==================  ================================
 
 ``P`` is the fleet prefix. ``t`` is the record's log time (seconds). Anything else
-on the log (the agent's own publications, drops, health) is output, not input.
+on the log (the agent's own publications, drops, health, ``mission_applied``) is
+output, not input. The Mission as received on ``P/{self|all}/cmd/mission`` is recorded
+too, but it is the ``local/{self}/mission`` record that drives the core (a re-sent
+mission is recorded once there, when handed to the core).
 """
 
 from __future__ import annotations
@@ -47,26 +53,30 @@ from protocol.messages import (
     Bearing,
     LinkCommand,
     Message,
+    Mission,
     ParticleSubset,
     TileMessage,
     VehicleState,
 )
+from protocol.topics import (
+    LOCAL_BEARING,
+    LOCAL_DROP,
+    LOCAL_DROPOUT,
+    LOCAL_MISSION,
+    LOCAL_MISSION_APPLIED,
+    LOCAL_OWN_STATE,
+    LOCAL_POSE,
+    LOCAL_REJECT,
+    LOCAL_STEP,
+    LOCAL_STEP_OUT,
+    local_topic,
+)
 
-#: Inputs that never went on the mesh (``local/{vehicle}/{name}``).
-LOCAL_STEP = "step"
-LOCAL_OWN_STATE = "own_state"
-LOCAL_BEARING = "bearing"
-LOCAL_DROPOUT = "dropout"
-LOCAL_POSE = "pose"
-#: Outputs recorded only locally.
-LOCAL_DROP = "drop"  # {"sender", "filter", "reason", "kind"}: a consensus message the core refused
-LOCAL_REJECT = "reject"  # {"key", "kind", "error", "size"}: a payload that failed validation
-LOCAL_STEP_OUT = "step_out"  # per step: index, released, applied, dropout, rejected
-
-
-def local_topic(vehicle: str, name: str) -> str:
-    """Topic of a local (never on the mesh) record of ``vehicle``."""
-    return f"local/{vehicle}/{name}"
+#: Local topics (``local/{vehicle}/{name}``) are defined once, in :mod:`protocol.topics`.
+__all__ = ["LOCAL_BEARING", "LOCAL_DROP", "LOCAL_DROPOUT", "LOCAL_MISSION",
+           "LOCAL_MISSION_APPLIED", "LOCAL_OWN_STATE", "LOCAL_POSE", "LOCAL_REJECT",
+           "LOCAL_STEP", "LOCAL_STEP_OUT", "Fed", "consensus_payload", "feed", "feed_local",
+           "local_topic"]
 
 
 @dataclass(frozen=True)
@@ -136,6 +146,8 @@ def feed_local(core: AgentCore, name: str, value: Any, t: float) -> Any:
     if name == LOCAL_DROPOUT:
         core.set_dropout(bool(value["active"]))
         return None
+    if name == LOCAL_MISSION and isinstance(value, Mission):
+        return core.on_mission(t, value.mission_id, value.version, value.document)
     if name == LOCAL_POSE:
         core.set_pose_stale(bool(value["stale"]))
         return None

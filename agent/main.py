@@ -2,20 +2,23 @@
 
 Thin: parse arguments, load the config, install SIGINT/SIGTERM handlers that set a stop
 event, run :class:`agent.node.AgentNode`. The node closes the vehicle link, the Zenoh
-session and the log within 2 s of the signal. Exit codes: 0 clean stop, 2 bad config
-or bad options (the only status systemd does not restart, ``RestartPreventExitStatus=2``),
-1 runtime failure (restarted). A run directory that cannot be written is not a config
-error: the agent runs without a log and says so (log line, Health ``status["log"]``).
+session and the log within 2 s of the signal. Exit codes: 0 clean stop (SIGTERM), 130
+after Ctrl-C (SIGINT), 2 bad config or bad options (the only status systemd does not
+restart, ``RestartPreventExitStatus=2``), 1 runtime failure (restarted). A run directory
+that cannot be written is not a config error: the agent runs without a log and says so
+(log line, Health ``status["log"]``).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from dataclasses import replace
 from pathlib import Path
 
+from agent.clitools import EXIT_INTERRUPTED
 from agent.config import ConfigError, load_config
 from protocol.disk import add_disk_args, check_disk_args, log_policy, prune_from_args
 from protocol.shell import EXIT_CONFIG, stop_on_signals
@@ -54,22 +57,28 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"pfleet agent: {args.config}: {e}", file=sys.stderr)
         return EXIT_CONFIG
+    for note in cfg.deprecations:
+        print(f"pfleet agent: {args.config}: warning: {note}", file=sys.stderr)
     if args.run_dir is not None:
         cfg = replace(cfg, run_dir=Path(args.run_dir))
     if args.insecure:
         cfg = replace(cfg, security=replace(cfg.security, insecure=True))
     if args.check:
+        from agent.preflight import cached_mission_text
+
         print(f"{args.config}: ok ({cfg.vehicle.role} {cfg.vehicle.id}, "
-              f"{len(cfg.filters)} filter(s))")
+              f"{cached_mission_text(cfg)})")
         return 0
     from agent.node import AgentNode  # zenoh/pymavlink only when running
 
-    stop = stop_on_signals()
+    got: list[int] = []
+    stop = stop_on_signals(got)
     from protocol.fleet_security import SecurityError
 
     try:
         prune_from_args(cfg.run_dir, args)
-        return AgentNode(cfg, stop, log_policy(args)).run()
+        rc = AgentNode(cfg, stop, log_policy(args)).run()
+        return EXIT_INTERRUPTED if rc == 0 and signal.SIGINT in got else rc
     except SecurityError as e:
         print(f"pfleet agent: {e}", file=sys.stderr)
         return EXIT_CONFIG

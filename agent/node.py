@@ -6,7 +6,9 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
 
 * drains the inbox: peer states / ground truth / gossip / link commands are fed to the
   core (:func:`agent.feed.feed`) and recorded with the time passed to the core; vehicle
-  commands go to the worker; missions are acknowledged; bad payloads are counted,
+  commands go to the worker; missions go through :class:`agent.mission_intake.
+  MissionIntake` (recorded, handed to the core, acknowledged with its verdict, cached;
+  the cached one is handed over at start); bad payloads are counted,
   logged (rate-limited) and recorded (rate-limited) under ``local/{id}/reject``;
 * every ``1 / step_rate_hz``: own state from the autopilot -> core, ``core.step(t)``,
   then publishes and records bearings, estimates and due gossip; a step that starts
@@ -16,7 +18,11 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
   watch (:mod:`agent.lostlink`: base station and peers silent -> the mission's action;
   a stale autopilot link -> ``core.set_pose_stale``, recorded as ``local/{id}/pose``).
 
-A ``target`` process runs the same loop without a core: state, commands, health.
+A ``target`` process runs the same loop with a core that never steps (it holds the
+mission): state, commands, health. Rates and the datum are the applied mission's (the
+timers are re-timed when one applies); until there is one the agent steps (not ready)
+at 10 Hz, publishes state (east/north 0, lat/lon true) at 5 Hz and health at 1 Hz,
+refuses vehicle commands and waits.
 The loop, the publisher cache, counters, rate limiters, the log and shutdown are the
 process shell's (:class:`protocol.shell.Process`); this module is the agent's mail
 handling and periodic work. Times are nanoseconds of the process timeline
@@ -35,9 +41,10 @@ from typing import Any
 
 import numpy as np
 
-from agent.bounds import bounds_for, violation
+from agent.applied import describe
+from agent.bounds import Bounds, bounds_for, violation
 from agent.commands import CommandRunner
-from agent.config import AgentConfig
+from agent.config import AgentConfig, core_document
 from agent.core import AgentCore, StepOutput
 from agent.doa_shell import RealSensor
 from agent.feed import (
@@ -53,6 +60,8 @@ from agent.feed import (
 )
 from agent.geo import LocalFrame
 from agent.lostlink import LostLinkWatch, policy_from, roster_from
+from agent.mission import to_document
+from agent.mission_intake import MissionIntake
 from agent.publish import step_messages
 from agent.security import LOCAL_REFUSED, agent_security, command_id
 from protocol.inbox import Inbox, LivelinessEvent, Received, TransportChange
@@ -70,7 +79,8 @@ from protocol.messages import (
     VehicleState,
 )
 from protocol.peers import PeerWatch
-from protocol.shell import Process, RateLimiter
+from protocol.shell import Process, RateLimiter, Timer
+from protocol.topics import LOCAL_CONFIG, LOCAL_LIVELINESS
 
 log = logging.getLogger("pfleet.agent")
 
@@ -102,7 +112,7 @@ def zenoh_spec(cfg: AgentConfig) -> dict[str, Any]:
             "multicast_scouting": z.multicast_scouting}
 
 
-def vehicle_link(cfg: AgentConfig, frame: LocalFrame) -> Any:
+def vehicle_link(cfg: AgentConfig, frame: LocalFrame | None) -> Any:
     """The (not yet started) :class:`agent.vehicle_link.VehicleLink` of ``cfg.mavlink``."""
     from agent.vehicle_link import VehicleLink
 
@@ -123,10 +133,11 @@ class AgentNode(Process):
         self.cfg = cfg
         self.id = cfg.vehicle.id
         self.keys = Keys(cfg.prefix)
-        self.frame = LocalFrame(cfg.datum.lat, cfg.datum.lon)
+        self.frame: LocalFrame | None = None  # the applied mission's datum
+        self.core = AgentCore(cfg)
         self.security = agent_security(cfg)
-        self.bounds = bounds_for(cfg.area)  # the mission's, once one arrives
-        self.core: AgentCore | None = AgentCore(cfg) if cfg.is_agent else None
+        self.bounds: Bounds | None = None  # the applied mission's (agent.bounds)
+        self.missions = MissionIntake(self.core, self._record, self._ack, self.counters.inc)
         self.log_policy = dict(log_policy or {})
         self._reject_records = RateLimiter(1.0, burst=_REJECT_RECORDS_PER_S)
         self._link_cmds: dict[str, tuple[bool, str]] = {}
@@ -137,7 +148,9 @@ class AgentNode(Process):
         self._last_state: Any = None
         self.peers = PeerWatch(self.id, self.keys, lambda name, data, t_ns: self._record(
             local_topic(self.id, name), data, t_ns))
-        self._step_timer: Any = None
+        self._step_timer: Timer | None = None
+        #: step, state and health timers (re-timed when a mission applies, :meth:`_retime`)
+        self._rate_timers: tuple[Timer | None, ...] = (None, None, None)
         self._lost = LostLinkWatch(self.clock.monotonic())
         self._lost_tick = self.clock.monotonic()
         #: vehicle ids of the mission (None until a mission arrives: everyone)
@@ -199,7 +212,7 @@ class AgentNode(Process):
         if isinstance(item, TransportChange):
             return
         if isinstance(item, LivelinessEvent):
-            self._record(local_topic(self.id, "liveliness"),
+            self._record(local_topic(self.id, LOCAL_LIVELINESS),
                          {"key": item.key, "alive": item.alive}, t_ns)
             return
         msg = item.message
@@ -221,16 +234,13 @@ class AgentNode(Process):
         if isinstance(msg, Mission):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self.counters.inc("commands.mission")
-            self.bounds = bounds_for(self.cfg.area, msg.document)
-            self._lost.policy = policy_from(msg.document)
-            self._roster = roster_from(msg.document)
-            self._ack(msg.mission_id, True, f"mission {msg.mission_id} v{msg.version} noted",
-                      t_ns)
+            if self.missions.offer(msg, t_ns).new and not self.cfg.is_agent:
+                self._use_frame()
             return
         if isinstance(msg, LinkCommand):
             self._link_command(item, msg, t_ns)
             return
-        if self.core is None:
+        if not self.cfg.is_agent:
             return  # a target consumes nothing else
         if self._roster is not None:
             info = self.keys.parse(item.key)
@@ -250,6 +260,20 @@ class AgentNode(Process):
                     "sender": fed.sender, "filter": fed.filter, "reason": fed.verdict.reason,
                     "kind": kind}, t_ns)
 
+    def _use_frame(self) -> None:
+        """The applied mission takes over: its datum becomes the frame of the vehicle link
+        and commands, its bounds, lost-link policy and roster (ids outside it refused)
+        hold, and the timers take its rates."""
+        ap = self.core.applied
+        if ap is not None and self._vehicle is not None and self._runner is not None:
+            self.frame = self._vehicle.frame = self._runner.frame = ap.frame
+            doc = to_document(ap.mission)
+            self.bounds = bounds_for(ap.area, doc)
+            self._lost.policy = policy_from(doc)
+            self._roster = roster_from(doc)
+            self._retime()
+            log.info("running mission %s v%d", ap.mission_id, ap.version)
+
     def _count_link(self, sender: str | None, accepted: bool) -> None:
         """Per directed link ``sender>self`` counters (the base station's link matrix)."""
         if sender is None or sender == self.id:
@@ -264,6 +288,9 @@ class AgentNode(Process):
         if cmd.target not in (self.id, "all"):
             return
         self.counters.inc("commands.vehicle")
+        if self.frame is None or self.bounds is None:
+            self._ack(cmd.command_id, False, "no mission yet (no datum to place it)", t_ns)
+            return
         why = violation(cmd.kind, cmd.params, self.bounds, self.frame.to_local)
         if why is not None:
             self.counters.inc("bounds.refused")
@@ -285,7 +312,7 @@ class AgentNode(Process):
             self.counters.inc("commands.duplicate")
             self._ack(msg.command_id, *done, t_ns)
             return
-        if self.core is None:
+        if not self.cfg.is_agent:
             result = (True, "target: no link emulator (ignored)")
         else:
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
@@ -345,7 +372,7 @@ class AgentNode(Process):
 
     def _set_pose_stale(self, stale: bool, t_ns: int) -> None:
         """The autopilot link went stale or fresh: recorded (a core input) and applied."""
-        if stale == self._pose_stale or self.core is None:
+        if stale == self._pose_stale or not self.cfg.is_agent:
             return
         self._pose_stale = stale
         self.counters.inc("autopilot.stale_events" if stale else "autopilot.fresh_events")
@@ -356,7 +383,6 @@ class AgentNode(Process):
                         self.role, self.id)
 
     def _step(self, t_ns: int) -> None:
-        assert self.core is not None
         t = t_ns / 1e9
         own = self._own_state_msg(t_ns)
         self._set_pose_stale(own is not None and own.stale, t_ns)
@@ -369,6 +395,8 @@ class AgentNode(Process):
             self._poll_sensor(t_ns, link_ok=own is not None and not own.stale)
         self._record(local_topic(self.id, LOCAL_STEP), {"t_ns": t_ns}, t_ns)
         out = self.core.step(t)
+        if self.missions.applied(out, t_ns):
+            self._use_frame()
         if not out.ready:
             self.counters.inc("steps.not_ready")
             return
@@ -379,7 +407,7 @@ class AgentNode(Process):
 
     def _poll_sensor(self, t_ns: int, link_ok: bool) -> None:
         """A real sensor's readings, aligned to their own time, recorded and fed."""
-        assert self._sensor is not None and self.core is not None
+        assert self._sensor is not None
         for a in self._sensor.poll(t_ns / 1e9, link_ok):
             b = Bearing(self.id, a.t, a.bearing, a.sigma, float(a.pos[0]), float(a.pos[1]),
                         a.relative, a.heading)
@@ -416,12 +444,12 @@ class AgentNode(Process):
         for k, v in self._vehicle.counters_snapshot().items():
             if isinstance(v, int) and v >= 0:
                 c[f"mavlink.{k}"] = v
-        if self.core is not None:
+        if self.cfg.is_agent:
             c["linkemu.queued"] = self.core.links.queued
             c["bearings.unused_stale_pose"] = self.core.bearings_unused
         st = self._vehicle.state()
         age = None if st is None else max(0.0, self.clock.monotonic() - st.position_time)
-        filters = {} if self.core is None else self.core.filter_health(t_ns / 1e9)
+        filters = self.core.filter_health(t_ns / 1e9)
         sensor = {}
         if self._sensor is not None:
             c.update(self._sensor.counters())
@@ -430,7 +458,7 @@ class AgentNode(Process):
         c.update(peer_counters)
         msg = Health(self.id, self.role, t_ns / 1e9, c, self.overruns, age, filters,
                      sensor=sensor, peers=peers, insecure=self.security.insecure,
-                     status=self.health_status())
+                     mission=describe(self.core.applied), status=self.health_status())
         self._publish(self.keys.health(self.id), msg, t_ns)
 
     # ------------------------------------------------------------------ main
@@ -448,7 +476,7 @@ class AgentNode(Process):
         for key in k.commands_for(self.id):
             self.mesh.subscribe(key, self.inbox)
         self.mesh.subscribe(k.health(), self.inbox)  # liveness of base and peers
-        if self.core is not None:
+        if self.cfg.is_agent:
             self.mesh.subscribe(k.state(), self.inbox)
             self.mesh.subscribe(k.particles(), self.inbox)
             self.mesh.subscribe(k.tiles(), self.inbox)
@@ -458,29 +486,47 @@ class AgentNode(Process):
         meta = {"vehicle": self.id, "role": self.role, "seed": str(cfg.seed),
                 "prefix": cfg.prefix, "config": repr(cfg)[:4000]}
         self.open_log(stack, Path(cfg.run_dir) / f"{self.id}.mcap", meta, **self.log_policy)
+        self._record(local_topic(self.id, LOCAL_CONFIG), core_document(cfg),
+                     self.clock.now_ns())
         self.open_mesh(stack, self.security.zenoh_config(zenoh_spec(cfg)), self.keys)
         self._vehicle = vehicle_link(cfg, self.frame)
         self._vehicle.start(wait=False)
         stack.callback(self._vehicle.close)
         self._runner = CommandRunner(self._vehicle, self.frame)
         stack.callback(self._runner.close)
+        self.missions.start(self.clock.now_ns())
+        self._use_frame()  # a target's cached mission applies at once
         if cfg.is_agent and cfg.sensor.kind in ("driver", "krakensdr", "net"):
-            self._sensor = RealSensor(cfg.sensor, step_rate_hz=cfg.step_rate_hz)
+            # the pose history is sized for the default 10 Hz step (a mission may differ)
+            self._sensor = RealSensor(cfg.sensor)
             stack.callback(self._sensor.close)
         self._subscribe()
         self.mesh.watch_liveliness(self.keys.liveliness(), self.inbox)
         self.mesh.watch_transports(self.inbox)
         self.mesh.declare_token(self.keys.liveliness(self.id, self.role))
-        if self.core is not None:
-            self._step_timer = self.every(1.0 / cfg.step_rate_hz, self._step, "step")
-        self.every(1.0 / cfg.state_rate_hz, self._state, "state")
-        self.every(1.0 / cfg.health_rate_hz, self._health, "health",
-                   first_s=1.0 / cfg.health_rate_hz)
+        step_s, state_s, health_s = self._rates_s()
+        if cfg.is_agent:
+            self._step_timer = self.every(step_s, self._step, "step")
+        self._rate_timers = (self._step_timer, self.every(state_s, self._state, "state"),
+                             self.every(health_s, self._health, "health", first_s=health_s))
         self.every(1.0, self._lost_link, "lost_link", first_s=1.0)
 
     def on_started(self) -> None:
         log.info("%s %s up: prefix %s, log %s", self.role, self.id, self.cfg.prefix,
                  self.log.path if self.log else "NONE (" + str(self.log_status) + ")")
+
+    def _rates_s(self) -> tuple[float, float, float]:
+        """Step, state and health periods of the applied mission (10, 5, 1 Hz before)."""
+        ap = self.core.applied
+        hz = (10.0, 5.0, 1.0) if ap is None else (
+            ap.step_rate_hz, ap.state_rate_hz, ap.health_rate_hz)
+        return (1.0 / hz[0], 1.0 / hz[1], 1.0 / hz[2])
+
+    def _retime(self) -> None:
+        """The timers take the applied mission's rates (from their next firing on)."""
+        for timer, period_s in zip(self._rate_timers, self._rates_s(), strict=True):
+            if timer is not None:
+                timer.period_ns = max(1, int(round(period_s * 1e9)))
 
     def on_stopping(self) -> None:
         log.info("%s %s stopping", self.role, self.id)

@@ -54,6 +54,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agent.clitools import add_log_level, deprecated_alias, setup_logging
+
 CHECKS = ("config", "security", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
 PASS, WARN, FAIL, SKIP = "pass", "warn", "fail", "skip"
 #: Rough recording volume of one agent with the default three filters, MB per hour
@@ -337,14 +339,23 @@ def nearest_existing(path: Path) -> Path:
     return p
 
 
+def cached_mission_text(cfg: Any) -> str:
+    """What the vehicle would run at start without a base station."""
+    from agent.mission_cache import load_cached
+
+    msg, why = load_cached(cfg.mission_cache_path)
+    if msg is not None:
+        return f"cached mission {msg.mission_id} v{msg.version}"
+    return f"no cached mission ({why})" if why else "no cached mission: waits for the base"
+
+
 # =============================================================================== shell
 def _gather_autopilot(cfg: Any, a: argparse.Namespace) -> list[Check]:
-    from agent.geo import LocalFrame
     from agent.node import vehicle_link
     from agent.vehicle_link import VehicleLinkError, VehicleLinkTimeout
 
     m = cfg.mavlink
-    link = vehicle_link(cfg, LocalFrame(cfg.datum.lat, cfg.datum.lon))
+    link = vehicle_link(cfg, None)  # heartbeat and fix only: no mission frame needed
     out: list[Check] = []
     try:
         try:
@@ -395,7 +406,7 @@ def _gather_mesh(cfg: Any, a: argparse.Namespace) -> tuple[dict[str, str], set[s
         inbox = Inbox(maxlen=10_000)
         mesh.subscribe(keys.state(), inbox)
         mesh.subscribe(keys.health(), inbox)
-        end = time.monotonic() + a.listen
+        end = time.monotonic() + a.listen_for
         while time.monotonic() < end:
             inbox.wait(0.1)
             for item in inbox.drain():
@@ -463,9 +474,8 @@ def gather(a: argparse.Namespace) -> list[Check]:
     except ConfigError as e:
         first = check_config(a.config, str(e).removeprefix(f"{a.config}: "))
         return [first] + [Check(n, SKIP, "config invalid") for n in CHECKS[1:]]
-    n = len(cfg.filters)
     checks = [check_config(a.config, None, f"{cfg.vehicle.role} {cfg.vehicle.id}, "
-                                           f"{n} filter{'s' if n != 1 else ''}")]
+                                           f"{cached_mission_text(cfg)}")]
     from agent.preflight_security import check_security
 
     checks.append(Check("security", SKIP, "--skip") if "security" in skip
@@ -485,7 +495,7 @@ def gather(a: argparse.Namespace) -> list[Check]:
         else:
             expect = [x for x in a.expect.split(",") if x] if a.expect else []
             checks.append(check_peers(cfg.vehicle.id, endpoints, members, expect))
-            checks.append(check_clock(offsets, a.max_clock_offset, a.listen))
+            checks.append(check_clock(offsets, a.max_clock_offset, a.listen_for))
         checks = [c if c.name not in skip else Check(c.name, SKIP, "--skip") for c in checks]
     else:
         checks += [Check("peers", SKIP, "--skip"), Check("clock", SKIP, "--skip")]
@@ -523,8 +533,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = ap.add_argument_group("mesh")
     g.add_argument("--peer-timeout", type=float, default=2.0, metavar="S",
                    help="TCP connect / liveliness query timeout (default 2)")
-    g.add_argument("--listen", type=float, default=3.0, metavar="S",
+    g.add_argument("--listen-for", dest="listen_for", type=float, default=3.0, metavar="S",
                    help="listen this long for peers' messages (clock offset, default 3)")
+    deprecated_alias(g, "--listen", "--listen-for", "listen_for", type=float)
     g.add_argument("--expect", default="", metavar="ID[,ID]",
                    help="fleet members that must be seen (e.g. a2,t,base)")
     g.add_argument("--max-clock-offset", type=float, default=0.25, metavar="S",
@@ -538,13 +549,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "systemd units use /var/lib/pfleet/runs)")
     g.add_argument("--min-free-mb", type=float, default=2048.0, metavar="MB",
                    help="free space needed (default 2048)")
+    add_log_level(ap, "WARNING")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point (``pfleet preflight``)."""
     a = build_parser().parse_args(argv)
-    for name in ("heartbeat_timeout", "gps_timeout", "peer_timeout", "listen",
+    setup_logging(a.log_level)
+    for name in ("heartbeat_timeout", "gps_timeout", "peer_timeout", "listen_for",
                  "max_clock_offset", "sensor_listen"):
         v = getattr(a, name)
         if not (math.isfinite(v) and v > 0):

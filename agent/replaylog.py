@@ -7,7 +7,7 @@ extra link specs, e.g. an injected dropout) and yields each step's output. With 
 injection the outputs equal the recorded ones bit for bit (``tests/test_agent_live``).
 
 Only records of this vehicle's inputs are fed: ``local/{id}/{own_state,bearing,
-dropout,pose,step}``, other vehicles' ``state`` and gossip, and link commands addressed to
+dropout,mission,pose,step}``, other vehicles' ``state`` and gossip, and link commands addressed to
 this vehicle or ``all``. The agent's own publications and ``local/{id}/drop`` etc. are
 outputs and are skipped.
 """
@@ -23,23 +23,27 @@ from agent.core import AgentCore, StepOutput
 from agent.feed import (
     LOCAL_BEARING,
     LOCAL_DROPOUT,
+    LOCAL_MISSION,
     LOCAL_OWN_STATE,
     LOCAL_POSE,
     LOCAL_STEP,
     feed,
     feed_local,
+    local_topic,
 )
 from agent.linkemu import LinkSpec
 from protocol.keys import Keys
 from protocol.log import LogRecord, read_log
+from protocol.topics import LOCAL_CONFIG
 
-_LOCAL_INPUTS = (LOCAL_OWN_STATE, LOCAL_BEARING, LOCAL_DROPOUT, LOCAL_POSE, LOCAL_STEP)
+_LOCAL_INPUTS = (LOCAL_OWN_STATE, LOCAL_BEARING, LOCAL_DROPOUT, LOCAL_MISSION, LOCAL_POSE,
+                 LOCAL_STEP)
 _MESH_INPUTS = ("state", "particles", "tiles", "cmd/link")
 
 
 def is_core_input(keys: Keys, vehicle: str, topic: str) -> bool:
     """Whether a log topic is one of ``vehicle``'s core inputs."""
-    local = f"local/{vehicle}/"
+    local = local_topic(vehicle, "")
     if topic.startswith(local):
         return topic[len(local):] in _LOCAL_INPUTS
     info = keys.parse(topic)
@@ -65,9 +69,9 @@ def replay(
 ) -> Iterator[StepOutput]:
     """Re-run ``cfg``'s core on its log; ``extra_links``: ``(t, spec)`` added at time t."""
     keys = Keys(cfg.prefix)
-    core = AgentCore(replace(cfg), seed=seed)
+    core = AgentCore(replace(cfg), seed=seed)  # its missions come from the log
     pending = sorted(extra_links, key=lambda x: x[0])
-    local = f"local/{cfg.vehicle.id}/"
+    local = local_topic(cfg.vehicle.id, "")
     for rec in core_inputs(path, keys, cfg.vehicle.id):
         t = rec.log_time_ns / 1e9
         while pending and pending[0][0] <= t:
@@ -81,3 +85,17 @@ def replay(
                 yield out
         elif rec.message is not None:
             feed(core, keys, rec.topic, rec.message, t)
+
+
+def recorded_config(path: str | os.PathLike) -> AgentConfig | None:
+    """The vehicle config a log's core ran with (its ``local/{id}/config`` record), or
+    None for logs without one (older runs, ``pfleet generate``)."""
+    from agent.config import parse_config
+
+    for rec in read_log(path):
+        parts = rec.topic.split("/")
+        if len(parts) == 3 and parts[0] == "local" and parts[2] == LOCAL_CONFIG:
+            if isinstance(rec.data, dict):
+                return parse_config({**rec.data, "mavlink": {"endpoint": "replay"}})
+            return None
+    return None

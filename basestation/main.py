@@ -15,7 +15,9 @@ callbacks only enqueue (protocol.mesh / protocol.inbox); one main loop at ~20 Hz
    peers' ``pfleet preflight`` measures its clock offset against) and redraw the view.
 
 SIGINT/SIGTERM stop the loop; the session and the log are closed within 2 s. The
-mission clock (dropout schedule ``start``) starts when this process starts.
+mission clock (plans, dropout schedule ``start``) starts when every listed vehicle has
+acknowledged the mission, or ``--start-timeout`` seconds (30) after this process
+started; the view names what it waits for, or that it started on the timeout.
 """
 
 from __future__ import annotations
@@ -25,11 +27,15 @@ import contextlib
 import logging
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from agent.clitools import EXIT_INTERRUPTED
+from agent.layout import with_agents
+from agent.mission import MissionError, load
 from basestation.cli_common import (
     add_security_args,
     add_zenoh_args,
@@ -37,14 +43,13 @@ from basestation.cli_common import (
     stop_event,
     zenoh_spec,
 )
-from basestation.layout import with_agents
-from basestation.mission import MissionError, load
 from basestation.monitor import Monitor
-from basestation.tracker import CommandTracker
+from basestation.tracker import START_TIMEOUT_S, CommandTracker
 from basestation.view import ViewInput, render, tty_frame
 from basestation.web.hook import WebHook, add_web_args
 from protocol import Health, Keys, LinkCommand, Message
 from protocol.peers import PeerWatch
+from protocol.topics import BASE_EVENTS, BASE_LIVELINESS, BASE_REJECTED
 
 logger = logging.getLogger("pfleet.base")
 
@@ -76,6 +81,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="stop after S seconds (default: run until Ctrl-C / SIGTERM)")
     p.add_argument("--no-schedule", action="store_true",
                    help="ignore the mission's dropout schedule")
+    p.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S, metavar="S",
+                   help="start the mission clock after S seconds even if some vehicle has "
+                        "not acknowledged the mission (default %(default)g)")
+    p.add_argument("--check", action="store_true",
+                   help="validate the mission (filters through the estimator factory) and "
+                        "exit: 0 valid, 2 invalid (the message names the bad key)")
     p.add_argument("--log-level", default=None, type=str.upper,
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                    help="events logged to stderr (journald): DEBUG, INFO, WARNING "
@@ -104,12 +115,14 @@ class BaseStation:
     """The loop state of one base-station run (the shell; logic lives in the pure parts)."""
 
     def __init__(self, mission: Any, mesh: Any, log: Any, keys: Keys, inbox: Any,
-                 t0: float, view: str, view_every: float, security: Any = None) -> None:
+                 t0: float, view: str, view_every: float, security: Any = None,
+                 start_timeout_s: float = START_TIMEOUT_S) -> None:
         self.mission = mission
         self.security = security
         self.auth_counters: dict[str, int] = {}
         self.mesh, self.log, self.keys, self.inbox = mesh, log, keys, inbox
-        self.tracker = CommandTracker(mission, t0, run_tag=f"b{int(t0) % 100000}")
+        self.tracker = CommandTracker(mission, t0, run_tag=f"b{int(t0) % 100000}",
+                                      start_timeout_s=start_timeout_s)
         self.monitor = Monitor(target=mission.target.id)
         self.pubs = _Publishers(mesh)
         self.view, self.view_every = view, view_every
@@ -117,6 +130,7 @@ class BaseStation:
         self.next_health = t0
         self.health_pub: Any = None
         self.external: dict[str, tuple[float, float, dict[str, Any], str]] = {}
+        self.clock_logged = False
         self.events: list[str] = []
         self.peers = PeerWatch("base", keys, lambda name, data, t_ns: self.log.write(
             f"local/{name}", data, log_time_ns=t_ns))  # real outages: protocol/peers.py
@@ -141,7 +155,7 @@ class BaseStation:
         if isinstance(item, TransportChange):
             return
         if isinstance(item, LivelinessEvent):
-            self.log.write("local/liveliness", {"key": item.key, "alive": item.alive},
+            self.log.write(BASE_LIVELINESS, {"key": item.key, "alive": item.alive},
                            log_time_ns=item.recv_time_ns)
             info = item.info
             if info is not None and info.kind == "alive":
@@ -155,7 +169,7 @@ class BaseStation:
             self.refused += 1  # Health: refused.not_in_roster
             return
         if item.message is None:
-            self.log.write("local/rejected", {"key": item.key, "error": item.error or "",
+            self.log.write(BASE_REJECTED, {"key": item.key, "error": item.error or "",
                                               "size": len(item.payload)},
                            log_time_ns=item.recv_time_ns)
             self.monitor.on_reject(item.key, item.error or "")
@@ -173,7 +187,7 @@ class BaseStation:
                 return
             self.tracker.on_ack(msg, now)
         elif kind == "state":
-            self.tracker.on_state(msg.vehicle, msg.east, msg.north)
+            self.tracker.on_state_latlon(msg.vehicle, msg.lat, msg.lon)
         elif (kind == "cmd/link" and isinstance(msg, LinkCommand)
               and not self._unverified("link", item, msg)):
             self._external_link(msg, now)
@@ -222,6 +236,10 @@ class BaseStation:
                     msg = self.security.sign_command(msg, now)
                 data = self.pubs.put(key, msg)
                 self.log.write(key, data)
+        if self.tracker.started is not None and not self.clock_logged:
+            self.clock_logged = True
+            self.log.write(BASE_EVENTS, {"event": "clock", "time": self.tracker.started,
+                                          "reason": self.tracker.start_reason})
         for e in self.tracker.outbox.log:
             self.note(e, logging.WARNING if " refused " in e else logging.INFO)
         self.tracker.outbox.log.clear()
@@ -239,7 +257,7 @@ class BaseStation:
         """Log a vehicle going silent, being heard again, or never heard after 10 s."""
         for v in self.mission.vehicles:
             if v.id not in self.monitor.states:
-                if self.tracker.mission_time(now) >= NEVER_HEARD_S and v.id not in self.silent:
+                if now - self.tracker.t0 >= NEVER_HEARD_S and v.id not in self.silent:
                     self.silent.add(v.id)
                     self.note(f"{v.id} SILENT: not heard since the start "
                               f"({NEVER_HEARD_S:g} s)", logging.WARNING)
@@ -275,8 +293,10 @@ class BaseStation:
             self.monitor, now, m.name, self.tracker.mission_time(now),
             tuple((v.id, v.role) for v in m.vehicles),
             {v.id: self.tracker.status(v.id) for v in m.vehicles}, tuple(windows),
-            tuple(self.events), bool(self.security and self.security.insecure),
-            dict(self.auth_counters)))
+            tuple(self.events), mission_version=self.tracker.version,
+            clock_note=self.tracker.clock_note(now),
+            insecure=bool(self.security and self.security.insecure),
+            security_counters=dict(self.auth_counters)))
 
     def draw(self, now: float) -> None:
         text = self.frame(now) + (f"web view: {self.web.url}\n" if self.web else "")
@@ -288,7 +308,7 @@ class BaseStation:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run until stopped; returns the exit code."""
+    """Run until stopped; returns the exit code (0, 2 bad input, 130 Ctrl-C)."""
     from protocol.inbox import Inbox
     from protocol.log import LogWriter
     from protocol.mesh import Mesh, MeshConfigError
@@ -300,6 +320,10 @@ def run(args: argparse.Namespace) -> int:
     except MissionError as e:
         print(f"pfleet base: {e}", file=sys.stderr)
         return 2
+    if args.check:
+        print(f"{args.mission}: ok (mission {mission.name}: {len(mission.agents)} agent(s), "
+              f"filters {', '.join(f.name for f in mission.agent.filters)})")
+        return 0
     if args.no_schedule:
         import dataclasses
 
@@ -343,12 +367,12 @@ def run(args: argparse.Namespace) -> int:
         mesh.watch_liveliness(keys.liveliness(), inbox)
         mesh.watch_transports(inbox)
         base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every,
-                           security)
+                           security, args.start_timeout)
         base.web = web
         base.note(f"mission {mission.name} started: {len(mission.vehicles)} vehicles, "
                   f"{len(mission.dropouts)} scheduled link-loss windows, recording to "
                   f"{run_dir / 'base.mcap'}")
-        log.write("local/base", {"event": "start", "t0": t0, "mission": mission.name,
+        log.write(BASE_EVENTS, {"event": "start", "t0": t0, "mission": mission.name,
                                  "dropouts": [list(map(str, (d.start, d.duration)))
                                               for d in mission.dropouts]})
         while not stop.is_set():
@@ -359,13 +383,13 @@ def run(args: argparse.Namespace) -> int:
                 base.handle(item, time.time())
             base.tick(time.time())
             inbox.wait(LOOP_S)
-        log.write("local/base", {"event": "stop", "time": time.time()})
+        log.write(BASE_EVENTS, {"event": "stop", "time": time.time()})
         if base.web is not None:
             base.web.close()
         if view != "none":
             base.draw(time.time())
         base.note("stopped")
-    return 0
+    return EXIT_INTERRUPTED if getattr(stop, "signum", None) == signal.SIGINT else 0
 
 
 def setup_logging(level: str | None, view: str) -> None:

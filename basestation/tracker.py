@@ -5,18 +5,24 @@ it returns what is due to be (re)published at time ``now`` and retires entries a
 :class:`protocol.CommandAck` messages arrive. :class:`CommandTracker` is the base
 station's command logic on top of it:
 
-* every vehicle gets the mission (a :class:`protocol.Mission` with the fleet's document)
-  and, independently of it, its plan's commands in order (:mod:`basestation.plan`), the
-  next one once the current one is acknowledged and complete;
+* every vehicle gets the mission (a :class:`protocol.Mission` with the fleet's document);
+* the **mission clock** starts when every listed vehicle has acknowledged the mission,
+  or ``start_timeout_s`` (default :data:`START_TIMEOUT_S`) after ``t0``, whichever comes
+  first (:meth:`CommandTracker.clock_note` says which); from then on every vehicle gets
+  its plan's commands in order (:mod:`basestation.plan`), the next one once the current
+  one is acknowledged and complete, and the dropout schedule runs on that clock;
 * an unacknowledged entry is re-sent every ``resend_s`` (a refused one, ``ok = false``,
   every ``retry_s``: the autopilot may not be ready yet);
 * a vehicle whose liveliness token (re)appears (a process started late or restarted)
-  has its current mission and command re-sent at once, acknowledged or not;
+  has its current mission and command re-sent at once, acknowledged or not; a
+  restarted one resumes its plan where the mission clock is (:func:`basestation.plan.
+  resume`: the command nominally running now, cut to what is left of it), not from the
+  start of the command it was on;
 * link commands (dropout on schedule or on demand) go to every agent they concern, and
   a re-send carries the *remaining* duration, so a late receiver does not extend the
   window; they expire at the end of their window.
 
-Times are seconds on the caller's clock; the mission clock starts at ``t0``.
+Times are seconds on the caller's clock.
 """
 
 from __future__ import annotations
@@ -26,8 +32,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from basestation.document import to_document
-from basestation.mission import Mission
+from agent.geo import LocalFrame
+from agent.mission import Mission, to_document
 from basestation.plan import (
     Command,
     FollowWaypoints,
@@ -36,6 +42,7 @@ from basestation.plan import (
     expected_duration,
     is_complete,
     plan_commands,
+    resume,
 )
 from protocol import CommandAck, Keys, LinkCommand, Message, VehicleCommand
 from protocol import Mission as MissionMsg
@@ -43,6 +50,8 @@ from protocol.linkspec import LinkSpec
 
 RESEND_S = 1.0
 RETRY_S = 2.0
+#: the mission clock starts at the latest this long after the base station (s)
+START_TIMEOUT_S = 30.0
 
 
 @dataclass
@@ -142,23 +151,29 @@ class Outbox:
         return any(not e.ok and not e.expired for e in self.entries.values())
 
 
-def vehicle_command(cmd: Command, command_id: str, vehicle: str) -> VehicleCommand:
+def vehicle_command(cmd: Command, command_id: str, vehicle: str,
+                    frame: LocalFrame) -> VehicleCommand:
     """A plan command as the wire's :class:`protocol.VehicleCommand`.
 
-    Waypoint lists carry ``speed`` (the first leg's) plus ``speeds`` and ``accept_radius``
-    as extra params (one per point), for vehicle links that honour per-leg speeds.
+    Positions travel as latitude/longitude (the plan's local metres converted with the
+    mission's datum, ``frame``): one frame on the wire, so a vehicle whose own datum
+    differs still goes to the right place. Waypoint lists carry ``speed`` (the first
+    leg's) plus ``speeds`` and ``accept_radius`` as extra params (one per point), for
+    vehicle links that honour per-leg speeds.
     """
     if isinstance(cmd, FollowWaypoints):
         w = cmd.waypoints
+        lat, lon = frame.to_latlon([p.east for p in w], [p.north for p in w])
         params: dict[str, Any] = {
-            "points": [[p.east, p.north] for p in w],
-            "frame": "local",
+            "points": [[float(a), float(b)] for a, b in zip(lat, lon, strict=True)],
+            "frame": "global",
             "speed": w[0].speed,
             "speeds": [p.speed for p in w],
             "accept_radius": w[-1].accept_radius,
         }
         return VehicleCommand(command_id, vehicle, "waypoints", params)
-    params = {"east": cmd.east, "north": cmd.north, "radius": cmd.radius}
+    la, lo = frame.to_latlon(cmd.east, cmd.north)
+    params = {"lat": float(la), "lon": float(lo), "radius": cmd.radius}
     if cmd.duration is not None:
         params["duration"] = cmd.duration
     return VehicleCommand(command_id, vehicle, "station_keep", params)
@@ -194,6 +209,8 @@ class VehicleProgress:
     started: float | None = None  # when the current command was acked
     position: tuple[float, float] | None = None
     done: bool = False  # all commands sent; the last one holds forever
+    current: Command | None = None  # what runs instead of commands[index] (a resumed rest)
+    current_from: tuple[float, float] | None = None  # where ``current`` nominally starts
     operator: str = ""  # id of an operator's command that suspends the plan ("" = none)
 
 
@@ -209,16 +226,21 @@ class CommandTracker:
         resend_s: float = RESEND_S,
         retry_s: float = RETRY_S,
         version: int | None = None,
+        start_timeout_s: float = START_TIMEOUT_S,
     ) -> None:
         self.mission = mission
+        self.start_timeout_s = float(start_timeout_s)
+        self.started: float | None = None  # when the mission clock started
+        self.start_reason = ""
         self.keys = Keys(mission.prefix)
+        self.frame = mission.frame
         self.t0 = t0
         self.tag = run_tag
         self.outbox = Outbox(resend_s, retry_s)
         self.version = max(1, int(t0)) if version is None else version
         self.document = to_document(mission)
         self.progress = {v.id: VehicleProgress(plan_commands(v)) for v in mission.vehicles}
-        self._nominal: dict[tuple[str, int], float | None] = {}  # (vehicle, command index)
+        self._nominal: dict[tuple[str, str], float | None] = {}  # (vehicle, command id)
         self.alive: dict[str, bool] = {}
         self.refusals: dict[str, str] = {}  # vehicle -> last refusal of its current command
         self._seq = itertools.count(1)
@@ -226,12 +248,37 @@ class CommandTracker:
         self._windows: list[tuple[float, float, dict[str, Any], str]] = []
         for v in mission.vehicles:
             self._send_mission(v.id)
-            self._start_command(v.id, 0)
 
     # ---------------------------------------------------------------- helpers
     def mission_time(self, now: float) -> float:
-        """Seconds since the mission started."""
-        return now - self.t0
+        """Seconds on the mission clock (0 until it starts)."""
+        return 0.0 if self.started is None else now - self.started
+
+    def _maybe_start(self, now: float) -> None:
+        """Start the mission clock once every vehicle acked the mission, or on timeout."""
+        if self.started is not None:
+            return
+        waiting = [v.id for v in self.mission.vehicles if not self.mission_acked(v.id)]
+        if not waiting:
+            reason = "every vehicle acknowledged the mission"
+        elif now - self.t0 >= self.start_timeout_s:
+            reason = (f"timeout after {self.start_timeout_s:g} s, no mission ack from "
+                      f"{', '.join(waiting)}")
+            now = self.t0 + self.start_timeout_s  # the clock starts at the timeout
+        else:
+            return
+        self.started, self.start_reason = now, reason
+        self.outbox.log.append(f"mission clock started: {reason}")
+        for v in self.mission.vehicles:
+            self._start_command(v.id, 0)
+
+    def clock_note(self, now: float) -> str:
+        """How the mission clock started, or what it waits for (the view shows it)."""
+        if self.started is not None:
+            return "" if self.start_reason.startswith("every") else f"clock: {self.start_reason}"
+        waiting = [v.id for v in self.mission.vehicles if not self.mission_acked(v.id)]
+        left = max(0.0, self.start_timeout_s - (now - self.t0))
+        return f"clock waits for mission acks from {', '.join(waiting)} (at most {left:.0f} s)"
 
     def _cid(self, kind: str, who: str) -> str:
         return f"{self.tag}.{kind}.{who}.{next(self._seq)}"
@@ -256,14 +303,17 @@ class CommandTracker:
     def _mission_cid(self, vid: str) -> str:
         return f"{self.tag}.mission.{vid}.v{self.version}"
 
-    def _start_command(self, vid: str, index: int, not_before: float | None = None) -> None:
+    def _start_command(self, vid: str, index: int, not_before: float | None = None,
+                       cmd: Command | None = None, start: tuple[float, float] | None = None
+                       ) -> None:
         p = self.progress[vid]
         if p.command_id:
             self.outbox.drop(vid, p.command_id)
-        cmd = p.commands[index]
+        p.current, p.current_from = cmd, start
+        cmd = cmd or p.commands[index]
         p.index, p.started = index, None
         p.command_id = self._cid("cmd", vid)
-        vc = vehicle_command(cmd, p.command_id, vid)
+        vc = vehicle_command(cmd, p.command_id, vid, self.frame)
         self.outbox.put(
             Entry(
                 vid,
@@ -287,23 +337,36 @@ class CommandTracker:
                 # vehicle processes remember a command id's outcome: a refused command is
                 # retried as a fresh command (new id) after retry_s
                 self.refusals[ack.sender] = ack.detail
-                self._start_command(ack.sender, p.index, not_before=now + self.outbox.retry_s)
+                self._start_command(ack.sender, p.index, not_before=now + self.outbox.retry_s,
+                                    cmd=p.current, start=p.current_from)
             return
         if p is not None and ack.command_id == p.command_id and p.started is None:
             p.started = now
             self.refusals.pop(ack.sender, None)
 
     def on_state(self, vehicle: str, east: float, north: float) -> None:
-        """A vehicle's position (from its VehicleState)."""
+        """A vehicle's position in the mission frame (its VehicleState's lat/lon converted
+        with the mission datum: :meth:`on_state_latlon`)."""
         if vehicle in self.progress:
             self.progress[vehicle].position = (east, north)
+
+    def on_state_latlon(self, vehicle: str, lat: float, lon: float) -> None:
+        """A vehicle's WGS-84 position (its own east/north may be in another frame)."""
+        e, n = self.frame.to_local(lat, lon)
+        self.on_state(vehicle, float(e), float(n))
 
     def on_alive(self, vehicle: str, alive: bool, now: float) -> None:
         """A liveliness token appeared (``alive``) or vanished."""
         was = self.alive.get(vehicle)
         self.alive[vehicle] = alive
         if alive and was is False and vehicle in self.progress:
-            self.outbox.reset(vehicle)  # restarted: mission + current command again
+            self.outbox.reset(vehicle)  # restarted: mission + current command again ...
+            if self.started is not None:  # ... resumed where the mission clock is
+                v = self.mission.vehicle(vehicle)
+                p = self.progress[vehicle]
+                i, cmd, start = resume(p.commands, v.start, self.mission_time(now))
+                if (i, cmd) != (p.index, p.current or p.commands[p.index]):
+                    self._start_command(vehicle, i, cmd=cmd, start=start)
         if alive and vehicle in self.progress:
             for e in self.outbox.pending(vehicle):
                 e.last_sent = None  # send now rather than at the next resend slot
@@ -384,11 +447,15 @@ class CommandTracker:
         if p.operator:
             self.outbox.drop(vid, p.operator)
         p.operator = ""
-        self._start_command(vid, p.index)
+        if self.started is not None:  # before the clock: its start sends the plan
+            self._start_command(vid, p.index, cmd=p.current, start=p.current_from)
         return p.command_id
 
     def tick(self, now: float) -> list[tuple[str, Message]]:
-        """Advance plans and the dropout schedule; what to publish now."""
+        """Start the clock when due, advance plans and the schedule; what to publish now."""
+        self._maybe_start(now)
+        if self.started is None:
+            return self.outbox.due(now)
         t = self.mission_time(now)
         while self._scheduled and self._scheduled[0].start <= t:
             spec: LinkSpec = self._scheduled.pop(0)
@@ -400,11 +467,11 @@ class CommandTracker:
             p = self.progress[v.id]
             if p.operator or p.started is None or p.index >= len(p.commands) - 1:
                 continue
-            cmd = p.commands[p.index]
-            key = (v.id, p.index)
-            if key not in self._nominal:  # constant per command: a long plan is walked once
-                self._nominal[key] = expected_duration(
-                    cmd, command_start(p.commands, p.index, v.start))
+            cmd = p.current or p.commands[p.index]
+            key = (v.id, p.command_id)  # constant per command: a long plan is walked once
+            if key not in self._nominal:
+                start = p.current_from or command_start(p.commands, p.index, v.start)
+                self._nominal[key] = expected_duration(cmd, start)
             nominal = self._nominal[key]
             if is_complete(cmd, now - p.started, p.position, nominal):
                 self._start_command(v.id, p.index + 1)
@@ -427,7 +494,10 @@ class CommandTracker:
     def status(self, vid: str) -> str:
         """One short text: the vehicle's command and whether it is acknowledged."""
         p = self.progress[vid]
-        label = _label(p.commands[p.index], p.index, len(p.commands))
+        if self.started is None and not p.operator:
+            return "mission ok, waiting for the clock" if self.mission_acked(vid) else \
+                "waiting for the mission ack"
+        label = _label(p.current or p.commands[p.index], p.index, len(p.commands))
         if p.operator:
             e = self.outbox.entries.get((vid, p.operator))
             label = e.label if e is not None else "operator"

@@ -418,6 +418,7 @@ class Health(Message):
     sensor: dict = field(default_factory=dict)  # real DoA sensor: kind, link, latency
     peers: dict = field(default_factory=dict)  # peer id -> plain dict (protocol/peers.py)
     insecure: bool = False  # schema v2: running without authentication (bench mode)
+    mission: dict = field(default_factory=dict)  # applied mission {name, id, version}; {} none
     status: dict = field(default_factory=dict)  # subsystem -> why it is degraded (text)
 
     def __post_init__(self) -> None:
@@ -436,6 +437,7 @@ class Health(Message):
             self._set(name, d)
         self._set("sensor", c.plain_dict("sensor", self.sensor))
         self._set("insecure", c.boolean("insecure", self.insecure))
+        self._set("mission", c.plain_dict("mission", self.mission))
         st = c.plain_dict("status", self.status)
         if len(st) > 32:
             raise MessageError("status: at most 32 entries")

@@ -155,14 +155,17 @@ class Timer:
             self.next_ns = mono_ns + self.period_ns
 
 
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (main thread only). Also ignores SIGXFSZ, so a
+def stop_on_signals(got: list[int] | None = None) -> threading.Event:
+    """An event set by SIGINT or SIGTERM (main thread only); each signal is appended to
+    ``got`` if given (so a caller can exit 130 after Ctrl-C). Also ignores SIGXFSZ, so a
     file-size limit makes writes fail with EFBIG (counted by the log) instead of
     killing the process."""
     ev = threading.Event()
 
     def handler(signum: int, _frame: Any) -> None:
         logging.getLogger("pfleet").info("signal %d: stopping", signum)
+        if got is not None:
+            got.append(signum)
         ev.set()
 
     signal.signal(signal.SIGINT, handler)

@@ -59,32 +59,37 @@ def _port() -> int:
 
 
 def _agent_config(root: Path, keys: Path, zport: int) -> Path:
+    """a1's vehicle config (field form) and, in its mission cache, a one-filter mission as
+    if the base station had sent it (no base station here)."""
+    from agent.mission import from_dict, to_document
+    from agent.mission_cache import store
+    from protocol.messages import Mission
+
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
     mport = udp.getsockname()[1]
     udp.close()
+    m = from_dict({
+        "mission": {"name": "hostile"}, "datum": {"lat": 42.0, "lon": -71.0},
+        "area": {"xmin": -50.0, "ymin": -50.0, "xmax": 50.0, "ymax": 50.0},
+        "agents": {"filters": [{"name": "pf", "kind": "pf",
+                                "params": {"num_particles": 500}}]},
+        "vehicles": {"a1": {"role": "agent", "start": [0.0, 0.0]},
+                     "t": {"role": "target", "start": [10.0, 10.0]}}})
+    store(root / "a1.mission", Mission(m.name, 1, to_document(m)))
     cfg = root / "a1.toml"
     cfg.write_text(f"""
 run_dir = "{root / 'run'}"
+mission_cache = "{root / 'a1.mission'}"
 [vehicle]
 id = "a1"
 [mavlink]
 endpoint = "udpout:127.0.0.1:{mport}"
-[datum]
-lat = 42.0
-lon = -71.0
-[area]
-xmin = -50.0
-ymin = -50.0
-xmax = 50.0
-ymax = 50.0
 [zenoh]
 listen = ["tcp/127.0.0.1:{zport}"]
 multicast_scouting = false
 [security]
 keys_dir = "{keys}"
-[filters.pf]
-num_particles = 500
 """)
     return cfg
 

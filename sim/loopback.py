@@ -8,10 +8,12 @@ every process listening on its own ``tcp/127.0.0.1:<free port>`` and connecting 
 the others, multicast scouting off (so two loopback fleets never mix). MAVLink: one
 UDP port per vehicle (``udpout`` from the simulator to the vehicle process's ``udpin``).
 
-It stops everything at the end of ``--duration`` or on Ctrl-C / SIGTERM: SIGTERM to
-every process group, SIGKILL to whatever is left after a grace period. Children also
-get SIGTERM if this process dies (``PR_SET_PDEATHSIG``). When a child exits on its
-own, loopback names it, its exit status and the last lines of its output
+``--duration`` counts from the end of start-up: when every vehicle process has accepted
+the mission the base station sends (its mission cache file appears; at most
+:data:`READY_S`). It stops everything at the end of ``--duration`` or on Ctrl-C /
+SIGTERM: SIGTERM to every process group, SIGKILL to whatever is left after a grace
+period. Children also get SIGTERM if this process dies (``PR_SET_PDEATHSIG``). When a
+child exits on its own, loopback names it, its exit status and the last lines of its output
 (``RUN_DIR/logs/<name>.log``), stops the rest and exits 1. Finally it writes
 ``RUN_DIR/summary.json`` (computed from the recorded logs, :mod:`basestation.summary`)
 and prints it as a table, then draws ``RUN_DIR/run.png`` (tracks, estimates, error
@@ -39,22 +41,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from basestation import tomlw
-from basestation.document import to_document
-from basestation.layout import with_agents
-from basestation.mission import Mission, MissionError, link_spec
-from basestation.mission import load as load_mission
+from agent.clitools import add_log_level
+from agent.layout import with_agents
+from agent.mission import Mission, MissionError, link_spec, to_document
+from agent.mission import load as load_mission
 from basestation.run_figure import run_figure
 from basestation.summary import summarize, table
 from basestation.web.hook import add_web_args, parse_web
 from protocol.linkspec import LinkSpec
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
 from sim.faults import Fault, FaultInjector, assess, fault_table, parse_faults
-from sim.missions import agent_config as mission_agent_config
+from sim.missions import vehicle_config, with_particles
 from sim.supervise import RestartPolicy
 
 GRACE_S = 3.0  # SIGTERM -> SIGKILL (for up to 12 processes; 0.25 s more per process beyond)
 STARTUP_S = 1.0  # vehicle sims first, then the vehicle processes, then the base station
+READY_S = 30.0  # at most this long for every vehicle to accept the mission (then run anyway)
 
 
 
@@ -150,20 +152,27 @@ def make_fleet_keys(m: Mission, run_dir: Path) -> Path:
 
 
 def agent_config(m: Mission, vid: str, run_dir: Path, mav_port: int, listen: str,
-                 connect: list[str], seed: int, particles: int | None,
-                 keys: Path | None = None) -> dict[str, Any]:
-    """The ``pfleet agent`` config (agent/config.py schema) of vehicle ``vid``
-    (``keys``: the fleet keys directory; None = insecure bench mode)."""
-    cfg = mission_agent_config(m, vid, seed, particles)
+                 connect: list[str], seed: int, keys: Path | None = None) -> dict[str, Any]:
+    """The ``pfleet agent`` config of vehicle ``vid``, in exactly the field form
+    (``agent/config.py``: the vehicle only; the base station sends the mission).
+    ``keys``: the fleet keys directory; None = insecure bench mode."""
+    cfg = vehicle_config(m, vid, seed, sensor_seed=seed + 1000)
     cfg["run_dir"] = str(run_dir)
+    cfg["mission_cache"] = str(run_dir / "cache" / f"{vid}.mission")
     cfg["security"] = ({"keys_dir": str(keys), "state_dir": str(run_dir / "state")}
                        if keys is not None else {"insecure": True})
     cfg["mavlink"] = {"endpoint": f"udpin:127.0.0.1:{mav_port}", "sysid": m.vehicle(vid).sysid}
     cfg["zenoh"] = {"mode": "peer", "listen": [listen], "connect": connect,
                     "multicast_scouting": False}
-    if "sensor" in cfg:
-        cfg["sensor"] = {"kind": "simulated", **cfg["sensor"], "seed": seed + 1000}
     return cfg
+
+
+def toml_text(data: dict[str, Any], header: str = "") -> str:
+    """TOML for ``data`` (tomli-w: any Unicode text round-trips), ``header`` as comments."""
+    import tomli_w
+
+    lines = "".join(f"# {x}\n" if x else "#\n" for x in header.splitlines())
+    return lines + tomli_w.dumps(data)
 
 
 def _pfleet(*args: str) -> list[str]:
@@ -171,20 +180,30 @@ def _pfleet(*args: str) -> list[str]:
 
 
 def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
-         duration: float, sensor: str = "simulated", insecure: bool = False,
-         web: str = "off") -> Fleet:
+         duration: float, sensor: str = "simulated", log_level: str = "INFO",
+         insecure: bool = False, web: str = "off") -> Fleet:
     """Write configs and the mission into ``run_dir``; the processes to start (not started).
 
-    ``sensor`` ``krakensdr`` / ``net``: the agents read their bearings through that real
-    driver from one ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them.
+    ``particles`` goes into the mission (every particle filter's ``num_particles``): the
+    agents run what the base station sends, nothing else. ``sensor`` ``krakensdr`` /
+    ``net``: the agents read their bearings through that real driver from one
+    ``pfleet doa-sim`` (:mod:`sim.doa_sim`) instead of simulating them; the mission
+    then publishes states at least at the bearing rate (one reading per state).
     Secure unless ``insecure``: a throwaway fleet CA in ``RUN_DIR/keys``, mutual TLS
     (``tls/`` endpoints), access control and signed commands (docs/security.md).
     ``web``: the base station's ``--web``."""
+    m = with_particles(m, particles)
+    if sensor != "simulated":
+        a = m.agent
+        m = dataclasses.replace(m, agent=dataclasses.replace(
+            a, state_hz=max(a.state_hz, a.bearing_hz)))
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config").mkdir(exist_ok=True)
+    for stale in (run_dir / "cache").glob("*.mission"):  # a reused run dir: not this mission
+        stale.unlink()
     (run_dir / "logs").mkdir(exist_ok=True)
     mission_file = run_dir / "mission.toml"
-    mission_file.write_text(tomlw.dumps(to_document(m), header=(
+    mission_file.write_text(toml_text(to_document(m), header=(
         f"{m.name}: the fleet pfleet loopback ran (generated; K = {len(m.agents)})")))
     fleet = Fleet(m, run_dir)
     names = [v.id for v in m.vehicles]
@@ -208,12 +227,14 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             "--log-level", "WARNING"), logs / f"sim-{v.id}.log", "vehicle-sim"))
         others = [e for n, e in fleet.endpoints.items() if n != v.id]
         cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id], others, seed + 10 * i,
-                           particles, keys)
+                           keys)
         if real is not None and v.role == "agent":
             cfg = real.configure(cfg, v.id)
         cfg_path = run_dir / "config" / f"{v.id}.toml"
-        cfg_path.write_text(tomlw.dumps(cfg, header=f"{v.id}: generated by pfleet loopback"))
-        fleet.procs.append(Proc(v.id, _pfleet("agent", "--config", str(cfg_path)),
+        cfg_path.write_text(toml_text(cfg, header=f"{v.id}: generated by pfleet loopback"),
+                            encoding="utf-8")
+        fleet.procs.append(Proc(v.id, _pfleet("agent", "--config", str(cfg_path),
+                                              "--log-level", log_level),
                                 logs / f"{v.id}.log", v.role))
     if real is not None:
         doa_listen = f"tcp/127.0.0.1:{free_port()}"
@@ -223,7 +244,7 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             logs / "doa-sim.log", "doa-sim"))
     base_args = ["base", "--mission", str(mission_file), "--run-dir", str(run_dir),
                  "--listen", fleet.endpoints["base"], "--no-multicast-scouting",
-                 "--view", view, "--web", web]
+                 "--view", view, "--log-level", log_level, "--web", web]
     base_args += (["--insecure"] if keys is None else
                   ["--keys", str(keys), "--state-dir", str(run_dir / "state")])
     for n in names:
@@ -376,10 +397,22 @@ def supervise(fleet: Fleet, duration: float, stop: threading.Event, restart: str
         _write_json(fleet.run_dir / "fleet.json", _fleet_json(fleet))
         if stop.is_set():
             return "interrupted", []
+    given_up: list[Proc] = []
+    # start-up ends when every vehicle accepted the mission (its cache file appears)
+    caches = [fleet.run_dir / "cache" / f"{v.id}.mission" for v in fleet.mission.vehicles]
+    ready_by = time.monotonic() + READY_S
+    while (not stop.is_set() and time.monotonic() < ready_by
+           and not all(c.exists() for c in caches)):
+        if restart == "no":
+            dead = [p for p in fleet.procs if p.popen is not None and p.popen.poll() is not None]
+            if dead:
+                return "crashed", dead
+        else:
+            given_up += _reap(fleet, time.monotonic())
+        stop.wait(0.2)
     t_start = time.monotonic()
     t_end = t_start + duration
     t_ready: float | None = None  # faults count from when every process has opened its log
-    given_up: list[Proc] = []
     try:
         while not stop.is_set():
             now = time.monotonic()
@@ -456,6 +489,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="where the agents' bearings come from: simulated in each agent "
                         "(default), or a simulated receiver read through the real "
                         "KrakenSDR (HTTP) or net (UDP JSON lines) driver")
+    add_log_level(p, "INFO")
     p.add_argument("--view", choices=("auto", "tty", "plain", "none"), default="auto",
                    help="base station live view (auto: tty on a terminal, else plain to "
                         "RUN_DIR/logs/base.log)")
@@ -528,7 +562,7 @@ def run(args: argparse.Namespace) -> int:
         web = (web[0], free_port())  # port 0, or the default one is taken
     web_arg = "off" if web is None else f"{web[0]}:{web[1]}"
     fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor,
-                 args.insecure, web_arg)
+                 args.log_level, args.insecure, web_arg)
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     outcome, dead = "interrupted", []

@@ -182,15 +182,21 @@ def _lab_edits(text: str, lab: NetnsLab | None, keys: Path | None) -> str:
 
 
 def deploy_vehicle_config(vid: str, num_particles: int = 2000, lab: NetnsLab | None = None,
-                          keys: Path | None = None, state: Path | None = None) -> str:
+                          keys: Path | None = None, state: Path | None = None, *,
+                          cache: Path, seed_mission: bool = False) -> str:
     """The shipped ``deploy/config/<vid>.toml`` with the lab's edits: the autopilot on the
-    namespace's own ``udpin:127.0.0.1:14550`` (what mavlink-router would feed),
-    ``num_particles``, the lab's addresses and, with ``keys``, the test's fleet keys and
-    ``state`` directory (the simulator must then sign with ``<keys>/<vid>.mavlink.key``);
-    without ``keys`` the insecure bench mode (plain TCP, no MAVLink signing)."""
+    namespace's own ``udpin:127.0.0.1:14550`` (what mavlink-router would feed), the lab's
+    addresses and, with ``keys``, the test's fleet keys and ``state`` directory (the
+    simulator must then sign with ``<keys>/<vid>.mavlink.key``); without ``keys`` the
+    insecure bench mode (plain TCP, no MAVLink signing). The mission cache is at ``cache``
+    (never the host's /var/lib/pfleet); ``seed_mission``: put the shipped mission (with
+    ``num_particles``) in that cache, as if accepted before, so the vehicle runs it
+    without a base station."""
     text = (_ROOT / "deploy" / "config" / f"{vid}.toml").read_text()
     text, n = re.subn(r"^endpoint = .*$", 'endpoint = "udpin:127.0.0.1:14550"', text,
                       flags=re.M)
+    assert n == 1
+    text, n = re.subn(r"^mission_cache = .*$", f'mission_cache = "{cache}"', text, flags=re.M)
     assert n == 1
     text = _lab_edits(text, lab, keys)
     if keys is not None and state is not None:
@@ -199,7 +205,15 @@ def deploy_vehicle_config(vid: str, num_particles: int = 2000, lab: NetnsLab | N
         text = re.sub(r"^signing_key_file = .*\n", "", text, flags=re.M)
         text = re.sub(r"^\[security\].*", "[security]\ninsecure = true\n", text,
                       flags=re.M | re.S)
-    return text.replace("num_particles = 2000", f"num_particles = {num_particles}")
+    if seed_mission:
+        from agent.mission import parse, to_document
+        from agent.mission_cache import store
+        from protocol.messages import Mission
+
+        mission_text = (_ROOT / "deploy" / "config" / "mission.toml").read_text()
+        m = parse(mission_text.replace("num_particles = 2000", f"num_particles = {num_particles}"))
+        store(cache, Mission(m.name, 1, to_document(m)))
+    return text
 
 
 def deploy_zenoh_config(lab: NetnsLab, keys: Path | None) -> str:

@@ -36,3 +36,25 @@ def test_speed_and_radii_limits_and_the_mission_max_speed():
     assert "accept_radius" in _v("waypoints", {"points": [[0.0, 50.0]], "accept_radius": 0.0})
     assert "radius" in _v("station_keep", {"radius": 1000.0})
     assert _v("stop", {}) is None and _v("arm", {"arm": True}) is None
+
+
+def test_the_mission_schema_carries_max_speed_to_the_bounds():
+    """``[mission] max_speed`` (agent.mission): default 3 m/s, round trip, plans checked."""
+    import pytest
+
+    from agent.mission import MissionError, from_dict, to_document
+    from tests.fleetdoc import mission_doc
+
+    doc = mission_doc()
+    m = from_dict(doc)
+    assert m.max_speed == 3.0  # the default; what the bounds used before the key existed
+    doc["mission"]["max_speed"] = 1.5
+    m = from_dict(doc)
+    assert m.max_speed == 1.5 and from_dict(to_document(m)) == m
+    b = bounds_for(m.area, to_document(m))  # what agent.node does on applying a mission
+    assert b.max_speed == 1.5
+    assert "speed" in violation("goto", {"east": 0.0, "north": 0.0, "speed": 2.0}, b,
+                                FRAME.to_local)
+    doc["vehicles"]["t"]["plan"] = [{"type": "goto", "at": [0.0, 50.0], "speed": 2.0}]
+    with pytest.raises(MissionError, match=r"vehicles\.t\.plan\[0\]\.speed: 2 m/s is above"):
+        from_dict(doc)

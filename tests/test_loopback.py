@@ -6,6 +6,7 @@ after the 10 s warm-up is under RMSE_BOUND_M (measured runs: 1.5-3 m).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -20,23 +21,33 @@ import numpy as np
 import pytest
 
 import sim.missions
-from agent.config import parse_config
-from basestation import tomlw
-from basestation.layout import with_agents
-from basestation.mission import MissionError
-from basestation.mission import load as load_mission
+from agent.applied import applied
+from agent.config import load_config
+from agent.layout import with_agents
+from agent.mission import MissionError
+from agent.mission import load as load_mission
+from basestation.summary import NOT_LINK_DROPS
 from protocol import Estimate, LinkCommand, VehicleState
 from protocol.log import read_log, scan_log
-from sim.loopback import agent_config, parse_schedule, plan
+from sim.loopback import agent_config, parse_schedule, plan, toml_text
+from sim.replay import recorded_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 RMSE_BOUND_M = 6.0
 
 
-def test_toml_writer_round_trips() -> None:
+def test_toml_writer_round_trips_any_text(tmp_path: Path) -> None:
     d = {"a": 1, "b": 2.5, "c": "x\"y", "d": [1, 2], "e": {"f": True, "g": {"h": "i"}},
-         "t": [{"k": 1}, {"k": 2}], "inline": [{"p": [1.0, 2.0]}], "key with space": 0}
-    assert tomllib.loads(tomlw.dumps(d, header="hi\nthere")) == d
+         "t": [{"k": 1}, {"k": 2}], "inline": [{"p": [1.0, 2.0]}], "key with space": 0,
+         "emoji": "lake \U0001f6a4 run", "cjk": "\u6e56"}
+    text = toml_text(d, header="hi\nthere")
+    assert text.startswith("# hi\n# there\n") and tomllib.loads(text) == d
+    # a mission whose description has an emoji is written and read back (it was written
+    # as surrogate escapes that the TOML reader rejected)
+    m = sim.missions.load(1)
+    m = dataclasses.replace(m, description="boats \U0001f6a4\U0001f6a4 on the lake")
+    plan(m, tmp_path, seed=1, particles=None, view="none", duration=5.0)
+    assert load_mission(tmp_path / "mission.toml").description == m.description
 
 
 def test_schedule_option() -> None:
@@ -56,7 +67,7 @@ def test_insecure_plan_is_plain_tcp_and_says_so(tmp_path: Path) -> None:
     assert all(e.startswith("tcp/127.0.0.1:") for e in fleet.endpoints.values())
     assert not (tmp_path / "keys").exists()
     assert "--insecure" in next(p for p in fleet.procs if p.name == "base").argv
-    cfg = parse_config(tomllib.loads((tmp_path / "config" / "a1.toml").read_text()), tmp_path)
+    cfg = load_config(tmp_path / "config" / "a1.toml")
     assert cfg.security.insecure
 
 
@@ -70,21 +81,29 @@ def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
     assert all(e.startswith("tls/127.0.0.1:") for e in fleet.endpoints.values())
     assert (tmp_path / "keys" / "roster.json").exists() and fleet.keys == tmp_path / "keys"
     assert "--keys" in next(p for p in fleet.procs if p.name == "base").argv
+    # the mission copy is the fleet actually run (K = 4, default layout, particles)
+    again = load_mission(tmp_path / "mission.toml")
+    assert again == fleet.mission and again.vehicles == m.vehicles
+    assert [f.params.get("num_particles") for f in again.agent.filters] == [700, 700, None, 700]
     for v in m.vehicles:
-        cfg = parse_config(tomllib.loads((tmp_path / "config" / f"{v.id}.toml").read_text()),
-                           tmp_path)
+        path = tmp_path / "config" / f"{v.id}.toml"
+        data = tomllib.loads(path.read_text())
+        # exactly the field form: the vehicle only, no mission settings
+        assert set(data) <= {"seed", "run_dir", "mission_cache", "vehicle", "mavlink", "zenoh",
+                             "mesh", "sensor", "security"}
+        cfg = load_config(path)
+        assert cfg.deprecations == ()
         assert cfg.vehicle.id == v.id and cfg.vehicle.role == v.role
         assert not cfg.zenoh.multicast_scouting and len(cfg.zenoh.connect) == 5
+        assert cfg.mission_cache_path == tmp_path / "cache" / f"{v.id}.mission"
+        ap = applied(cfg, again)  # and it can run the mission the base station sends
         assert cfg.security.keys_dir == tmp_path / "keys" and not cfg.security.insecure
         if v.role == "agent":
-            assert [f.name for f in cfg.filters] == ["pf", "pf-spread", "bayes", "pf-fused"]
-            assert cfg.filter("pf").params["M"] == 700
-            assert cfg.sensor.sigma_deg == m.agent.sigma_deg
-    # the mission copy is the fleet actually run (K = 4, default layout included)
-    again = load_mission(tmp_path / "mission.toml")
-    assert again == m
-    d = agent_config(m, "t", tmp_path, 1, "tcp/127.0.0.1:1", [], 0, None)
-    assert "filters" not in d and d["vehicle"]["role"] == "target"
+            assert [f.name for f in ap.filters] == ["pf", "pf-spread", "bayes", "pf-fused"]
+            assert ap.filter("pf").params["M"] == 700
+            assert ap.sigma_deg == m.agent.sigma_deg
+    d = agent_config(m, "t", tmp_path, 1, "tcp/127.0.0.1:1", [], 0)
+    assert "sensor" not in d and d["vehicle"]["role"] == "target"
 
 
 def test_sixteen_agent_fleet_plan(tmp_path: Path) -> None:
@@ -97,12 +116,13 @@ def test_sixteen_agent_fleet_plan(tmp_path: Path) -> None:
     assert kinds.count("vehicle-sim") == 17 and kinds.count("agent") == 16
     assert kinds.count("target") == 1 and kinds.count("base") == 1
     assert len(set(fleet.endpoints.values())) == 18
+    sent = load_mission(tmp_path / "mission.toml")
     for v in m.agents:
-        cfg = parse_config(tomllib.loads((tmp_path / "config" / f"{v.id}.toml").read_text()),
-                           tmp_path)
-        assert len(cfg.zenoh.connect) == 17 and cfg.step_rate_hz == m.agent.step_hz
-        assert cfg.filter("pf").params["M"] == 2000 and cfg.filter("pf").gossip_rate_hz == 2.0
-    assert load_mission(tmp_path / "mission.toml") == m
+        cfg = load_config(tmp_path / "config" / f"{v.id}.toml")
+        ap = applied(cfg, sent)
+        assert len(cfg.zenoh.connect) == 17 and ap.step_rate_hz == m.agent.step_hz
+        assert ap.filter("pf").params["M"] == 2000 and ap.filter("pf").gossip_rate_hz == 2.0
+    assert sent == m
 
 
 def _gone(pid: int) -> bool:
@@ -157,7 +177,8 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
          "--dropout-schedule", "16:10", "--run-dir", "run", "--seed", "3",
          "--view", "plain"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert time.time() - t0 < 60
+    # start-up (processes, every vehicle accepting the mission) + 40 s + the summary
+    assert time.time() - t0 < 80
     pids = _pids(run)
     assert len(pids) == 7 and all(_gone(pid) for pid in pids.values()), pids
     s = json.loads((run / "summary.json").read_text())
@@ -183,7 +204,9 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
         ests = [r.message for r in recs if isinstance(r.message, Estimate)
                 and r.message.filter == f]
         drops = [r.log_time_ns / 1e9 for r in recs
-                 if r.topic == f"local/{a}/drop" and r.data.get("filter") == f]
+                 if r.topic == f"local/{a}/drop" and r.data.get("filter") == f
+                 # (gossip for a filter not running yet, before the mission, is no link loss)
+                 and r.data.get("reason") not in NOT_LINK_DROPS]
         rx = [r for r in recs if r.topic.endswith(f"/filter/{f}/particles")
               or r.topic.endswith(f"/filter/{f}/tiles")]
         rx = [r for r in rx if not r.topic.startswith(f"pfleet/{a}/")]
@@ -209,6 +232,24 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
         assert rmse == pytest.approx(row["rmse"], abs=0.35)
         assert row["rmse"] < RMSE_BOUND_M, row
         assert row["rejected"] == 0
+
+    # Every agent ran the mission the base station sent (recorded in its log), and the
+    # joint replay uses that recorded mission; Health named it.
+    sent = load_mission(run / "mission.toml")
+    assert recorded_mission(run) == sent
+    health = [r.message for r in read_log(run / "base.mcap", topics=["pfleet/a1/health"])]
+    assert health and health[-1].mission["name"] == "mission1"
+    assert health[-1].filters["pf"]["num_particles"] == 2000
+    # `pfleet replay --as-recorded`: every agent's live log through its core again, from
+    # what the log holds (config, mission, inputs): the estimates, bit for bit
+    from sim.replay import main as replay_main
+
+    assert replay_main([str(run), "--as-recorded", "--out", str(tmp_path / "asrec")]) == 0
+    doc = json.loads((tmp_path / "asrec" / "as_recorded.json").read_text())
+    assert doc["identical"] and set(doc["agents"]) == {"a1", "a2"}
+    for a in doc["agents"].values():
+        assert set(a["filters"]) == {"pf", "pf-spread", "bayes"}
+        assert all(f["replayed"] == f["recorded"] > 300 for f in a["filters"].values())
 
     # Replaying the recorded loopback run twice with the same seed (and an injected
     # dropout) gives identical estimates: replay is deterministic on live recordings.

@@ -111,11 +111,15 @@ def test_a_clock_step_neither_stops_nor_reorders_the_agent(run):
 
 
 def test_stale_autopilot_means_no_bearings_and_health_says_why(run):
-    rd, _s, _p = run
+    rd, s, _p = run
     h = _health(rd, "a1")
     assert any("autopilot" in x.status for x in h)
     assert h[-1].counters["bearings.unused_stale_pose"] > 0
-    poses = [r.data["stale"] for r in read_log(rd / "a1.mcap", ["local/a1/pose"])]
+    # from the cut on: a (re)started a1 may also see a stale pose for a moment before its
+    # first heartbeat (the sim still streams positions to the restarted process)
+    t_cut = _faults(s)["8:autopilot:a1:3"]["time"]
+    poses = [r.data["stale"] for r in read_log(rd / "a1.mcap", ["local/a1/pose"])
+             if r.log_time_ns / 1e9 >= t_cut]
     assert poses[:2] == [True, False]  # (a stalled machine may make it stale once more)
 
 

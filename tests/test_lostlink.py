@@ -5,13 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.core import AgentCore
 from agent.lostlink import LostLinkPolicy, LostLinkWatch, policy_from
-from basestation.document import to_document
-from basestation.mission import MissionError, parse
+from agent.mission import MissionError, parse, to_document
 from protocol.clock import Clock
 from protocol.shell import RateLimiter, Timer
-from tests.test_agent_core import TARGET, _cfg
+from tests.test_agent_core import TARGET, _core
 from tests.test_mission import BASE
 
 
@@ -45,7 +43,7 @@ def test_mission_lost_link_table_round_trips_and_is_validated():
 
 
 def test_a_stale_pose_discards_bearings_and_the_filters_only_predict():
-    core = AgentCore(_cfg())
+    core = _core()
     core.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
     for k in range(20):
         core.on_target_truth(k * 0.1, TARGET)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from agent.mission import load
 from basestation.main import BaseStation
-from basestation.mission import load
 from protocol.auth import sign_ack
 from protocol.codec import encode
 from protocol.fleet_security import FleetSecurity, SecurityError
@@ -38,13 +38,14 @@ def _base(keys, insecure=False):
     m = load(MISSION1)
     sec = FleetSecurity("base", m.prefix, None if insecure else keys, None, insecure,
                         command_sequence=True)
-    return BaseStation(m, None, _Log(), Keys(m.prefix), Inbox(), 0.0, "none", 1.0, sec)
+    return BaseStation(m, None, _Log(), Keys(m.prefix), Inbox(), 0.0, "none", 1.0, security=sec)
 
 
 def test_only_acks_signed_by_the_named_vehicle_count(keys):
     base = _base(keys)
-    entry = next(e for e in base.tracker.outbox.entries.values()
-                 if e.recipient == "a1" and not e.aliases)
+    # a1's mission (until every vehicle acked it the mission clock waits: no plan commands)
+    entry = next(e for e in base.tracker.outbox.entries.values() if e.recipient == "a1")
+    assert entry.aliases
     k = base.keys.ack("a1")
 
     def hear(ack: CommandAck) -> None:

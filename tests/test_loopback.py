@@ -248,7 +248,7 @@ def test_loopback_mission1_with_scheduled_dropout(tmp_path: Path) -> None:
     doc = json.loads((tmp_path / "asrec" / "as_recorded.json").read_text())
     assert doc["identical"] and set(doc["agents"]) == {"a1", "a2"}
     for a in doc["agents"].values():
-        assert set(a["filters"]) == {"pf", "pf-spread", "bayes"}
+        assert set(a["filters"]) == {"pf", "pf-spread", "bayes", "pf-fused"}
         assert all(f["replayed"] == f["recorded"] > 300 for f in a["filters"].values())
 
     # Replaying the recorded loopback run twice with the same seed (and an injected

@@ -80,11 +80,12 @@ SLACK_S = 1.5
 #: The TLS variant is now the shipped default (mutual TLS with Ed25519 fleet keys,
 #: access control, signed commands). Since that switch its session often comes back
 #: only after ~11 s, or not within the run, after the 20 s radio-off outage (plain TCP
-#: as before); not understood yet (ACL off: no better), so it runs as a known failure
-#: until the reconnect owner has looked (docs/reconnect.md, docs/security.md).
+#: as before): the TLS transport does not expire its lease while both sides keep sending
+#: into the dead link (Zenoh 1.10's TLS link; not the keys, the ACL or a config value:
+#: docs/reconnect.md "Diagnosis"), so it runs as a known failure until that is fixed.
 VARIANTS = ("plain", pytest.param("tls", marks=pytest.mark.xfail(
-    reason="TLS reconnect after a radio-off outage regressed with the secure default "
-           "(fleet Ed25519 keys + ACL); under investigation", strict=False)))
+    reason="Zenoh 1.10 TLS: the lease does not expire under two-way traffic into a "
+           "dead link (docs/reconnect.md, Diagnosis)", strict=False)))
 
 
 @dataclass

@@ -17,6 +17,13 @@ from typing import Any
 
 from .limits import ZENOH_RX_MAX_MESSAGE_SIZE
 
+#: SO_SNDBUF of every TLS link (8 MiB; the kernel caps it at 2 x net.core.wmem_max).
+#: Zenoh 1.10's TLS link does not expire its lease while a write into a dead peer is
+#: blocked on a full send buffer: with the autotuned buffer a 20 s radio outage under
+#: two-way gossip kept the stale transport alive until after the return
+#: (docs/reconnect.md "Diagnosis"); a buffer that holds more than a lease of traffic does not block.
+TLS_SO_SNDBUF = 8 * 1024 * 1024
+
 
 def harden(conf: Any) -> Any:
     """Apply pfleet's receive limits to a ``zenoh.Config`` (in place; returned)."""
@@ -30,7 +37,7 @@ def tls_settings(ca: Path | str, cert: Path | str, key: Path | str) -> dict[str,
     return {"root_ca_certificate": str(ca), "listen_private_key": str(key),
             "listen_certificate": str(cert), "connect_private_key": str(key),
             "connect_certificate": str(cert), "enable_mtls": True,
-            "verify_name_on_connect": False}
+            "verify_name_on_connect": False, "so_sndbuf": TLS_SO_SNDBUF}
 
 
 def tls_endpoint(endpoint: str) -> str:

@@ -77,15 +77,10 @@ HANDSHAKE_SLACK_S = 0.3
 #: scheduling slack on a loaded 2-core machine for times measured by the processes'
 #: main loops (liveliness events are handled at most 0.1 s late, Health ticks at 1 Hz)
 SLACK_S = 1.5
-#: The TLS variant is now the shipped default (mutual TLS with Ed25519 fleet keys,
-#: access control, signed commands). Since that switch its session often comes back
-#: only after ~11 s, or not within the run, after the 20 s radio-off outage (plain TCP
-#: as before): the TLS transport does not expire its lease while both sides keep sending
-#: into the dead link (Zenoh 1.10's TLS link; not the keys, the ACL or a config value:
-#: docs/reconnect.md "Diagnosis"), so it runs as a known failure until that is fixed.
-VARIANTS = ("plain", pytest.param("tls", marks=pytest.mark.xfail(
-    reason="Zenoh 1.10 TLS: the lease does not expire under two-way traffic into a "
-           "dead link (docs/reconnect.md, Diagnosis)", strict=False)))
+#: The TLS variant is the shipped default (mutual TLS with Ed25519 fleet keys, access
+#: control, signed commands); its links carry an 8 MiB send buffer, without which Zenoh's
+#: TLS lease did not expire during the outage (docs/reconnect.md "Diagnosis").
+VARIANTS = ("plain", "tls")
 
 
 @dataclass

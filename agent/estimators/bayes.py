@@ -31,13 +31,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validate import as_point, as_positive, as_tile_payload
+from ._validate import as_point, as_tile_payload
 from .api import Area, Estimate, EstimatorInputError, apply_one_by_one, validate_each
 from .dispersion import dispersion_from_moments, lambda_max, mixture_moments
 from .hexgrid import HexGrid
 from .likelihood import bearing_log_likelihood, normalise_log_weights
 from .motion import step_variance
-from .pf import bearing_input, check_sender
+from .pf import check_sender, measurement_inputs
 
 FUSIONS = ("product", "channel", "chernoff")
 #: largest diffusion coefficient per explicit substep (stability needs <= 1/6)
@@ -143,9 +143,7 @@ class HexBayesFilter:
         heading: float | None = None,
     ) -> None:
         """``p *= N(theta; theta_hat(tile centre), sigma^2)``, normalise (guarded)."""
-        a = as_point(agent_pos, "agent_pos")
-        theta = bearing_input(bearing, heading)
-        s = self.sigma if sigma is None else as_positive(sigma, "sigma")
+        a, theta, s = measurement_inputs(agent_pos, bearing, sigma, heading, self.sigma)
         ll = bearing_log_likelihood(self.grid.centres, a, theta, s)
         ll -= ll.max()
         post = self._p.ravel() * np.exp(ll)

@@ -49,11 +49,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validate import _as_float_array, as_point, as_positive
+from ._validate import _as_float_array, as_point
 from .api import Area, BearingBatch, Estimate, EstimatorInputError
 from .likelihood import bearing_log_likelihood, normalise_log_weights
 from .motion import random_walk
-from .pf import bearing_input, check_sender
+from .pf import check_sender, measurement_inputs
 from .resample import resample
 from .tiled import tiled_mean
 
@@ -199,9 +199,7 @@ class FusedParticleFilter:
         heading: float | None = None,
     ) -> None:
         """Weight by ``N(theta; theta_hat(p), sigma^2)``, resample M; number it for gossip."""
-        a = as_point(agent_pos, "agent_pos")
-        theta = bearing_input(bearing, heading)
-        s = self.sigma if sigma is None else as_positive(sigma, "sigma")
+        a, theta, s = measurement_inputs(agent_pos, bearing, sigma, heading, self.sigma)
         z = (float(a[0]), float(a[1]), float(theta), float(s))
         self._p = self._weigh(self._p, [z])
         self._applied.setdefault(self._k, []).append(z)

@@ -44,6 +44,15 @@ def bearing_input(bearing, heading) -> float:
     return geo.relative_to_global_bearing(b, as_scalar(heading, "heading"))
 
 
+def measurement_inputs(agent_pos, bearing, sigma, heading,
+                       default_sigma: float) -> tuple[np.ndarray, float, float]:
+    """The validated ``(agent_pos, global bearing, sigma)`` of one ``update_bearing`` call
+    (Eq. (3)'s inputs; ``sigma`` None: the filter's own)."""
+    a = as_point(agent_pos, "agent_pos")
+    s = default_sigma if sigma is None else as_positive(sigma, "sigma")
+    return a, bearing_input(bearing, heading), s
+
+
 class ParticleFilter:
     """``kind`` "pf" (no spreading) or "pf-spread". Build through ``make_estimator``."""
 
@@ -122,9 +131,7 @@ class ParticleFilter:
         ``bearing``: global math angle (rad), or, if ``heading`` (compass, rad) is given,
         relative to the hull (rad, CW from the bow), see :mod:`agent.geo`.
         """
-        a = as_point(agent_pos, "agent_pos")
-        theta = bearing_input(bearing, heading)
-        s = self.sigma if sigma is None else as_positive(sigma, "sigma")
+        a, theta, s = measurement_inputs(agent_pos, bearing, sigma, heading, self.sigma)
         w, underflow = normalise_log_weights(bearing_log_likelihood(self._p, a, theta, s))
         self.underflow_recoveries += int(underflow)
         self._p = resample(self._p, w, self.M, self.rng, self.resampling)

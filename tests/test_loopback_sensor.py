@@ -110,7 +110,10 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
             assert not any(t_stop + 2.5 < t < t_cont - 0.2 for t in used)
             assert any(t > t_cont + 1.0 for t in used)  # and used again after it
         else:
-            assert c.get("sensor.stale_link", 0) == 0
+            # a2's autopilot never stalled: it went on using bearings through a1's stall
+            # (a brief stale spell of its own, e.g. at start under load, is not a1's doing)
+            used = [r.message.time for r in bearings]
+            assert any(t_stop + 2.5 < t < t_cont - 0.2 for t in used), c
     # the recorded run replays bit for bit (bearings at their own time and pose)
     path = run / "a1.mcap"
     cfg = load_config(run / "config" / "a1.toml")

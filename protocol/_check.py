@@ -135,9 +135,12 @@ def bulk_array(
     if v.dtype.kind not in "biuf" or v.dtype.kind == "b":
         raise MessageError(f"{name}: expected a numeric array, got dtype {v.dtype}")
     if target.kind == "f":
-        with np.errstate(over="ignore", invalid="ignore"):
-            a = np.ascontiguousarray(v, dtype=target)
-        if not np.all(np.isfinite(a)):
+        if v.dtype == target:  # no cast (every array decoded from the wire)
+            a = np.ascontiguousarray(v)
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):
+                a = np.ascontiguousarray(v, dtype=target)
+        if not np.isfinite(a).all():
             raise MessageError(f"{name}: not finite")
     else:
         if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
@@ -148,10 +151,18 @@ def bulk_array(
         a = np.ascontiguousarray(v, dtype=target)
         if v.dtype.kind == "f" and not np.array_equal(a, v):
             raise MessageError(f"{name}: non-integer values")
-    if a is v:
+    if a is v and not _views_bytes(v):  # a view of immutable bytes needs no copy
         a = a.copy()
     a.setflags(write=False)
     return a
+
+
+def _views_bytes(a: np.ndarray) -> bool:
+    """Whether ``a``'s memory is an immutable ``bytes`` object (a decoded wire array)."""
+    base: Any = a
+    while isinstance(base, np.ndarray):
+        base = base.base
+    return isinstance(base, bytes)
 
 
 def plain(name: str, v: Any) -> Any:

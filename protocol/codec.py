@@ -32,6 +32,10 @@ SCHEMA_VERSION = 2
 SUPPORTED_VERSIONS = frozenset({1, 2})
 _DTYPES = {"<f4": 4, "<u4": 4}
 _FIELDS = {cls: dataclasses.fields(cls) for cls in MESSAGE_TYPES.values()}  # type: ignore[arg-type]
+#: per type, (name, bulk dtype or None, required) of each field: from_wire's hot loop
+_SPECS = {cls: tuple((f.name, f.metadata.get("bulk"),
+                      f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+                     for f in fields) for cls, fields in _FIELDS.items()}
 
 
 def _array_to_wire(a: np.ndarray, dtype: str) -> dict[str, Any]:
@@ -102,13 +106,12 @@ def from_wire(d: Any, expected_type: type | tuple[type, ...] | None = None) -> M
     if expected_type is not None and not issubclass(cls, expected_type):
         raise MessageError(f"expected {_names(expected_type)}, got {t!r}")
     kwargs: dict[str, Any] = {}
-    for f in _FIELDS[cls]:
-        if f.name not in d:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise MessageError(f"{t}: missing field {f.name!r}")
+    for name, dt, required in _SPECS[cls]:
+        if name not in d:
+            if required:
+                raise MessageError(f"{t}: missing field {name!r}")
             continue
-        dt = f.metadata.get("bulk")
-        kwargs[f.name] = _array_from_wire(f.name, d[f.name], dt) if dt else d[f.name]
+        kwargs[name] = _array_from_wire(name, d[name], dt) if dt else d[name]
     return cls(**kwargs)
 
 

@@ -41,6 +41,9 @@ from .messages import (
 ALL = "all"
 DEFAULT_PREFIX = "pfleet"
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+#: most keys Keys.parse remembers (a fleet of 16 uses a few hundred)
+_PARSE_CACHE = 4096
+_PARSE_CACHE_KEY_LEN = 256
 
 #: key kind -> (message type, name of the message field that must equal the key's owner)
 KIND_TYPES: dict[str, tuple[type[Message], str | None]] = {
@@ -85,6 +88,9 @@ class Keys:
             _chunk("prefix", ch, wildcard=False)
         self.prefix = prefix
         self._depth = prefix.count("/") + 1
+        #: parse() results by key: every received sample is parsed up to three times
+        #: (kind, type, owner check); bounded, so hostile keys cannot grow it
+        self._parsed: dict[str, KeyInfo | None] = {}
 
     def __repr__(self) -> str:
         return f"Keys({self.prefix!r})"
@@ -150,7 +156,22 @@ class Keys:
     # --- parsing ---------------------------------------------------------------
     def parse(self, key: str) -> KeyInfo | None:
         """Classify a concrete key of this fleet; None if it is not one of ours."""
-        if not isinstance(key, str) or not key.startswith(self.prefix + "/"):
+        if not isinstance(key, str):
+            return None
+        try:
+            return self._parsed[key]
+        except KeyError:
+            pass
+        info = self._parse(key)
+        if len(key) > _PARSE_CACHE_KEY_LEN:
+            return info  # ours are short: a long key is not worth remembering
+        if len(self._parsed) >= _PARSE_CACHE:
+            self._parsed.clear()
+        self._parsed[key] = info
+        return info
+
+    def _parse(self, key: str) -> KeyInfo | None:
+        if not key.startswith(self.prefix + "/"):
             return None
         rest = key.split("/")[self._depth:]
         if not rest or not all(_CHUNK.match(c) for c in rest):

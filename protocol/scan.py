@@ -36,11 +36,35 @@ _LIMIT = {"str": MAX_STR_BYTES, "bin": MAX_BIN_BYTES, "array": MAX_ARRAY_LEN,
 _UINT = {1: struct.Struct(">B"), 2: struct.Struct(">H"), 4: struct.Struct(">I")}
 
 
+def _action(b: int) -> tuple[int, int]:
+    """What byte ``b`` starts: (kind, n) with kind 0 skip n bytes, 1 open a container of
+    n children, 2 a str/bin/array/map whose length is a big-endian uint of n bytes,
+    3 not allowed."""
+    if b <= 0x7F or b >= 0xE0:  # fixint
+        return (0, 0)
+    if b <= 0x8F:  # fixmap: keys and values
+        return (1, (b & 0x0F) * 2)
+    if b <= 0x9F:  # fixarray
+        return (1, b & 0x0F)
+    if b <= 0xBF:  # fixstr
+        return (0, b & 0x1F)
+    if b in _FIXED:
+        return (0, _FIXED[b])
+    if b in _SIZED:
+        return (2, _SIZED[b][1])
+    return (3, 0)  # 0xC1 (never used) and the ext types
+
+
+#: _action() of every byte value, looked up once per object
+_ACTIONS = tuple(_action(b) for b in range(256))
+
+
 def scan(data: bytes) -> int:
     """Check ``data``'s structure against the limits; returns the number of objects."""
     n = len(data)
     pos = 0
     nodes = 0
+    actions = _ACTIONS
     # stack of remaining child counts of the open containers
     stack: list[int] = [1]
     while stack:
@@ -55,37 +79,31 @@ def scan(data: bytes) -> int:
             raise MessageError("truncated msgpack")
         b = data[pos]
         pos += 1
-        if b <= 0x7F or b >= 0xE0:  # fixint
+        kind, k = actions[b]
+        if kind == 0:
+            pos += k
             continue
-        if 0x80 <= b <= 0x9F:  # fixmap / fixarray
-            count = (b & 0x0F) * 2 if b <= 0x8F else b & 0x0F
-            if count:
+        if kind == 1:
+            if k:
                 if len(stack) > MAX_WIRE_DEPTH:
                     raise MessageError(f"msgpack nested deeper than {MAX_WIRE_DEPTH}")
-                stack.append(count)
+                stack.append(k)
             continue
-        if 0xA0 <= b <= 0xBF:  # fixstr
-            pos += b & 0x1F
-            continue
-        if b in _FIXED:
-            pos += _FIXED[b]
-            continue
-        sized = _SIZED.get(b)
-        if sized is None:  # 0xC1 (never used) and the ext types
+        if kind == 3:
             raise MessageError(f"msgpack type 0x{b:02x} not allowed")
-        kind, width = sized
-        if pos + width > n:
+        what = _SIZED[b][0]
+        if pos + k > n:
             raise MessageError("truncated msgpack")
-        length = _UINT[width].unpack_from(data, pos)[0]
-        pos += width
-        if length > _LIMIT[kind]:
-            raise MessageError(f"msgpack {kind} of {length} > {_LIMIT[kind]}")
-        if kind in ("str", "bin"):
+        length = _UINT[k].unpack_from(data, pos)[0]
+        pos += k
+        if length > _LIMIT[what]:
+            raise MessageError(f"msgpack {what} of {length} > {_LIMIT[what]}")
+        if what in ("str", "bin"):
             pos += length
         elif length:
             if len(stack) > MAX_WIRE_DEPTH:
                 raise MessageError(f"msgpack nested deeper than {MAX_WIRE_DEPTH}")
-            stack.append(length * 2 if kind == "map" else length)
+            stack.append(length * 2 if what == "map" else length)
     if pos != n:
         raise MessageError("truncated msgpack" if pos > n else "trailing bytes after msgpack")
     return nodes

@@ -300,3 +300,18 @@ def test_fuzz_structured_garbage_values_only_message_error():
                 except MessageError:
                     rejected += 1
     assert rejected > 300
+
+
+def test_arrays_are_read_only_and_a_callers_array_is_copied_but_wire_bytes_are_not():
+    """Messages are immutable: an array passed in by code is copied (the caller may change
+    it later); an array decoded from the wire views immutable bytes, so decode skips the
+    copy (the hot receive path) and the result still cannot be written."""
+    p = np.zeros((3, 2), dtype="<f4")
+    m = ParticleSubset("a1", "pf", 1.0, p, 3)
+    p[0, 0] = 9.0
+    assert m.particles[0, 0] == 0.0 and not m.particles.flags.writeable
+    got = decode(encode(m))
+    assert not got.particles.flags.writeable
+    with pytest.raises(ValueError):
+        got.particles[0, 0] = 1.0
+    assert got == m

@@ -86,3 +86,20 @@ def test_check_rejects_spoofed_sender_wrong_filter_and_type():
     k.check(k.vehicle_command("all"), cmd)
     with pytest.raises(MessageError):
         k.check(k.vehicle_command("a2"), cmd)
+
+
+def test_parse_remembers_keys_but_hostile_keys_cannot_grow_its_memory():
+    """parse() is memoised for the hot receive path (three parses per sample); a flood of
+    distinct keys must neither grow the memo without bound nor change any answer."""
+    from protocol import keys as keys_mod
+
+    k = Keys("pfleet")
+    good = k.particles("a1", "pf")
+    first = k.parse(good)
+    assert k.parse(good) is first  # remembered
+    for i in range(3 * keys_mod._PARSE_CACHE):
+        assert k.parse(f"pfleet/x{i}/filter/pf/particles").owner == f"x{i}"
+    assert len(k._parsed) <= keys_mod._PARSE_CACHE
+    long_key = "pfleet/" + "a" * 300 + "/state"
+    assert k.parse(long_key) is None and long_key not in k._parsed
+    assert k.parse(good) == first

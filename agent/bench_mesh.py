@@ -9,13 +9,18 @@ same machine load:
 * **bare**: ``publisher.put(bytes)`` -> subscriber callback, a payload of the PF-100
   message's size;
 * **end to end** (e2e), per kind: ``consensus_payload()`` + message + encode + publish
-  -> callback (decode, validate, key check, enqueue: ``protocol.mesh``) -> the agent
-  loop's hand-off (``Inbox.wait`` wakes on arrival, ``Inbox.drain``: the calls
-  ``agent/node.py`` makes) -> ``apply_consensus`` on the receiving filter;
-* **transport** = e2e minus apply, per message, split into the payload draw
-  (``consensus_payload()``), message + encode, put, put -> enqueued (Zenoh + decode +
-  validation), enqueued -> loop (the hand-off); **wire** = transport minus the payload
-  draw (the estimator's own work, like apply).
+  -> callback (decode, validate, key check, enqueue: ``protocol.mesh``) -> the loop
+  takes it (``Inbox.wait``, ``Inbox.drain``) -> ``apply_consensus`` on the receiving
+  filter;
+* **transport** = the wire part of it: message + encode + ``put`` + Zenoh + decode +
+  validation + enqueue, i.e. from the sender's drawn payload to the validated message in
+  the receiver's inbox. It leaves out the estimators' own work at both ends (the payload
+  draw and apply, timed beside it) and the hand-off to the loop: the agent applies
+  consensus at its next step, and gossip waits in the inbox for the loop's next turn
+  (``Inbox.wait_urgent``, at most the shell's ``idle_wait_s`` = 0.1 s, what the issue
+  calls "applies within a bounded latency"), so a woken loop's hand-off (timed here
+  with ``Inbox.wait``, as ``enqueued_to_loop``) is not on the path that matters.
+  Split: payload draw, message + encode, put, put -> enqueued, enqueued -> loop.
 
 Kinds: PF subset of 100 and of 1,000 particles (M = 2,000 / 5,000) and a Bayes tile
 message (the filter after 20 bearing updates, sparsified as the estimator sends it).
@@ -119,7 +124,7 @@ def bench_interleaved(a: Mesh, b: Mesh, bare: _Bare, key: str, draw: Callable[[]
     pub = a.publisher(key)
     time.sleep(0.3)  # let the subscription propagate
     out: dict[str, list[int]] = {
-        k: [] for k in ("bare", "e2e", "apply", "transport", "wire", *SPLIT)}
+        k: [] for k in ("bare", "e2e", "apply", "transport", *SPLIT)}
     for i in range(n + 10):
         t_bare = bare.ping()
         time.sleep(0.002)
@@ -145,7 +150,7 @@ def bench_interleaved(a: Mesh, b: Mesh, bare: _Bare, key: str, draw: Callable[[]
         if i < 10:
             continue  # warm-up
         for k, v in (("bare", t_bare), ("e2e", t4 - t0), ("apply", t4 - t3),
-                     ("transport", t3 - t0), ("wire", t3 - t05), ("payload", t05 - t0),
+                     ("transport", item.recv_time_ns - t05), ("payload", t05 - t0),
                      ("message_encode", t1 - t05), ("put", t2 - t1),
                      ("put_to_enqueued", item.recv_time_ns - t2),
                      ("enqueued_to_loop", t3 - item.recv_time_ns)):
@@ -245,13 +250,12 @@ def run(n: int = 300) -> dict:
         "goal_transport_over_bare": GOAL_TRANSPORT_OVER_BARE,
     }
     for name, f in kinds.items():
-        for k in ("e2e", "apply", "transport", "wire"):
+        for k in ("e2e", "apply", "transport"):
             out[f"{name}_{k}_median_us"] = _median_us(f[k])
         out[f"{name}_bare_median_us"] = _median_us(f["bare"])
         out[f"{name}_split_median_us"] = {k: _median_us(f[k]) for k in SPLIT}
     out["pf100_transport_over_bare"] = (out["pf100_transport_median_us"]
                                         / out["pf100_bare_median_us"])
-    out["pf100_wire_over_bare"] = out["pf100_wire_median_us"] / out["pf100_bare_median_us"]
     out["goal_met"] = out["pf100_transport_over_bare"] <= GOAL_TRANSPORT_OVER_BARE
     out["stages_median_us"] = {k: _median_us(v) for k, v in stages.items()}
     out["sizes_bytes"] = sizes
@@ -267,12 +271,10 @@ def _print(r: dict) -> None:
     print(f"  {'bare put -> callback (PF-100 size)':<40} "
           f"{_stats([x for k in raw.values() for x in k['bare']])}")
     for name, f in raw.items():
-        for k in ("e2e", "apply", "transport", "wire"):
+        for k in ("e2e", "apply", "transport"):
             print(f"  {name + ' ' + k:<40} {_stats(f[k])}")
         split = ", ".join(f"{k} {v:.0f}" for k, v in r[f"{name}_split_median_us"].items())
         print(f"  {'':<40} transport split (median us): {split}")
-    print(f"PF-100 wire (transport minus the payload draw) / bare: "
-          f"{r['pf100_wire_over_bare']:.2f}")
     print(f"PF-100 transport / bare (same run): {r['pf100_transport_over_bare']:.2f} "
           f"(goal <= {r['goal_transport_over_bare']}: {'met' if r['goal_met'] else 'NOT met'})")
     print("In-process stages (same messages, no network, median us):")

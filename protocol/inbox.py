@@ -96,6 +96,15 @@ class Inbox:
     item is dropped (counted as ``overflow``, or ``overflow.commands``), so a flood of
     gossip never evicts a queued command. Commands are handed out first.
 
+    Waking: :meth:`wait` returns as soon as anything is queued; :meth:`wait_urgent`
+    (what a process loop calls) only for an *urgent* item (commands, liveliness and
+    transport events, and whatever ``accept(..., urgent=True)`` enqueues) or once
+    ``wake_backlog`` items are queued. Gossip and telemetry are accepted with
+    ``urgent=False`` (:mod:`protocol.mesh` chooses by key kind): they are decoded and
+    validated on arrival, and the loop takes them in one batch at its next turn (at most
+    its ``idle_wait_s`` later), so a receiver's cost does not include one thread wake
+    and one loop turn per message (docs/performance.md, "Transport").
+
     Counters: ``received.<kind>`` (accepted), ``rejected.<kind>`` (bad messages),
     ``overflow``, ``overflow.commands``, ``liveliness``, ``transport``; ``last_error`` is
     the latest rejection reason. A rejected payload is kept (``keep_rejected``) truncated
@@ -105,24 +114,29 @@ class Inbox:
     def __init__(self, maxlen: int = 10_000, keep_rejected: bool = False,
                  max_bytes: int = DEFAULT_MAX_BYTES, command_maxlen: int = 1024,
                  command_max_bytes: int = DEFAULT_COMMAND_BYTES,
-                 clock: Callable[[], int] = time.time_ns) -> None:
+                 clock: Callable[[], int] = time.time_ns, wake_backlog: int = 256) -> None:
         #: what stamps ``recv_time_ns`` (a process shell sets its Clock.now_ns here)
         self.clock = clock
         self._main = _Queue(maxlen, max_bytes)
         self._cmds = _Queue(command_maxlen, command_max_bytes)
         self.keep_rejected = keep_rejected
         self._cond = threading.Condition()
+        #: queued items that make wait_urgent() return before its timeout
+        self.wake_backlog = wake_backlog
+        self._wake = False
         self._counters: dict[str, int] = {}
         self.last_error: str | None = None
 
     def _count(self, name: str, n: int = 1) -> None:
         self._counters[name] = self._counters.get(name, 0) + n
 
-    def _push(self, item: Received | LivelinessEvent) -> None:
+    def _push(self, item: Received | LivelinessEvent, urgent: bool = True) -> None:
         is_cmd = isinstance(item, Received) and isinstance(item.message, COMMAND_TYPES)
         dropped = (self._cmds if is_cmd else self._main).push(item)
         if dropped:
             self._count("overflow.commands" if is_cmd else "overflow", dropped)
+        if urgent or is_cmd or len(self._main.q) >= self.wake_backlog:
+            self._wake = True
         self._cond.notify()
 
     def _pop(self) -> Received | LivelinessEvent:
@@ -134,11 +148,12 @@ class Inbox:
         with self._cond:
             return self._main.bytes + self._cmds.bytes
 
-    def accept(self, kind: str, item: Received | LivelinessEvent) -> None:
-        """Enqueue a valid item (called from Zenoh threads)."""
+    def accept(self, kind: str, item: Received | LivelinessEvent, urgent: bool = True) -> None:
+        """Enqueue a valid item (called from Zenoh threads); ``urgent=False``: it may wait
+        for the loop's next turn (see the class docstring)."""
         with self._cond:
             self._count(kind)
-            self._push(item)
+            self._push(item, urgent)
 
     def reject(self, kind: str, key: str, payload: bytes, error: str) -> None:
         """Count a bad message (and enqueue it if ``keep_rejected``)."""
@@ -149,14 +164,16 @@ class Inbox:
                 kept = payload[:KEEP_REJECTED_BYTES]
                 if len(kept) < len(payload):
                     error = f"{error} [payload of {len(payload)} bytes, kept {len(kept)}]"
-                self._push(Received(key, kept, None, self.clock(), error))
+                self._push(Received(key, kept, None, self.clock(), error), urgent=False)
 
     def drain(self, max_items: int | None = None) -> list[Received | LivelinessEvent]:
         """Take everything queued (or at most ``max_items``), oldest first; never blocks."""
         with self._cond:
             total = len(self._main.q) + len(self._cmds.q)
             n = total if max_items is None else min(max_items, total)
-            return [self._pop() for _ in range(n)]
+            out = [self._pop() for _ in range(n)]
+            self._wake = n < total  # what is left is handled at once
+            return out
 
     def get(self, timeout: float | None = None) -> Received | LivelinessEvent | None:
         """The oldest item, waiting up to ``timeout`` s (None: forever); None on timeout."""
@@ -169,6 +186,11 @@ class Inbox:
         """Wait until something is queued; True if so."""
         with self._cond:
             return self._cond.wait_for(self._any, timeout)
+
+    def wait_urgent(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for an urgent item (or a backlog); True if woken."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._wake, timeout)
 
     def _any(self) -> bool:
         return bool(self._main.q or self._cmds.q)

@@ -29,6 +29,9 @@ from .messages import Message
 from .reconnect import apply_reconnect
 
 MODES = ("peer", "client", "router")
+#: key kinds (protocol.keys) whose samples do not wake a process loop at once: high-rate
+#: gossip and telemetry the loop takes in one batch at its next turn (Inbox.wait_urgent)
+LAZY_KINDS = frozenset({"state", "bearing", "particles", "tiles", "estimate", "health"})
 CONFIG_KEYS = ("mode", "listen", "connect", "multicast_scouting", "gossip_scouting",
                "config_file")
 
@@ -185,13 +188,16 @@ class Mesh:
     # --- subscribing -----------------------------------------------------------
     def subscribe(self, key_expr: str, inbox: Inbox,
                   expected_type: type[Message] | tuple[type[Message], ...] | None | str = "auto",
-                  check_key: bool = True, local: bool = False) -> Any:
+                  check_key: bool = True, local: bool = False,
+                  urgent: bool | None = None) -> Any:
         """Subscribe; each sample is decoded and enqueued on ``inbox`` or counted as rejected.
 
         ``expected_type="auto"`` takes the type from the concrete key (a sample on a key
         this fleet does not define is rejected); ``check_key`` also requires the
         message's sender/filter to match the key. ``local=False`` ignores this
-        session's own publications.
+        session's own publications. ``urgent``: whether a sample wakes the process loop
+        at once (:meth:`Inbox.wait_urgent`); None: by key kind, every kind but
+        ``LAZY_KINDS`` (gossip and telemetry, taken at the loop's next turn).
         """
         keys = self.keys
 
@@ -210,7 +216,8 @@ class Mesh:
                 msg = decode(payload, exp)  # type: ignore[arg-type]
                 if check_key:
                     keys.check(key, msg)
-                inbox.accept(f"received.{kind}", Received(key, payload, msg, inbox.clock()))
+                inbox.accept(f"received.{kind}", Received(key, payload, msg, inbox.clock()),
+                             urgent if urgent is not None else kind not in LAZY_KINDS)
             except MessageError as e:
                 inbox.reject(kind, key, payload, str(e))
             except Exception as e:  # never let anything escape into Zenoh's thread

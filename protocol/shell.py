@@ -380,7 +380,7 @@ class Process:
             if end is not None:
                 wait = min(wait, (end - clock.mono_ns()) / 1e9)
             if wait > 0:
-                if self.inbox is not None:
-                    self.inbox.wait(wait)
+                if self.inbox is not None:  # gossip waits for the next turn (<= wait)
+                    self.inbox.wait_urgent(wait)
                 else:
                     self.stop.wait(wait)

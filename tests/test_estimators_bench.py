@@ -46,11 +46,13 @@ def test_bench_mesh_json_over_real_zenoh(capsys):
     assert bench_cli.main(["mesh", "--n", "3", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     for key in ("bare_median_us", "pf100_transport_median_us", "pf100_apply_median_us",
-                "pf100_e2e_median_us", "pf100_wire_median_us", "bayes_transport_median_us"):
+                "pf100_e2e_median_us", "bayes_transport_median_us"):
         assert r[key] > 0
     split = r["pf100_split_median_us"]
     assert set(split) == set(bench_mesh.SPLIT)
     assert r["pf100_e2e_median_us"] >= r["pf100_apply_median_us"]
+    # transport is one part of e2e (it leaves out the draw, the hand-off and apply)
+    assert r["pf100_e2e_median_us"] > r["pf100_transport_median_us"]
     assert r["sizes_bytes"]["pf_subset_100"] < r["sizes_bytes"]["pf_subset_1000"]
 
 

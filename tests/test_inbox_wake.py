@@ -1,5 +1,7 @@
-"""The agent loop wakes on arrival: ``Inbox.wait`` returns as soon as a Zenoh thread
-enqueues (issue 15), instead of sleeping until the next tick."""
+"""Waking a process loop: ``Inbox.wait`` returns as soon as a Zenoh thread enqueues;
+``Inbox.wait_urgent`` (what the shell's loop calls) only for urgent items (commands,
+liveliness, transport events) or a backlog, so gossip is taken in one batch at the
+loop's next turn instead of costing one wake per message (issue 15)."""
 
 from __future__ import annotations
 
@@ -27,3 +29,48 @@ def test_wait_returns_at_once_when_something_is_queued():
     inbox = Inbox()
     inbox.accept("liveliness", LivelinessEvent("k", False, 0))
     assert inbox.wait(0.0) is True and len(inbox) == 1
+
+
+def _lazy(i: int = 0):
+    from protocol.inbox import Received
+
+    return Received(f"pfleet/a2/filter/pf/particles#{i}", b"x", None, 0)
+
+
+def test_gossip_does_not_wake_the_loop_but_is_there_at_its_next_turn():
+    inbox = Inbox()
+    inbox.accept("received.particles", _lazy(), urgent=False)
+    t0 = time.monotonic()
+    assert inbox.wait_urgent(0.05) is False  # slept its whole turn
+    assert time.monotonic() - t0 >= 0.04
+    assert len(inbox.drain()) == 1  # and the message waited for it, not lost
+
+
+def test_an_urgent_item_wakes_the_loop_and_a_drain_rearms_it():
+    inbox = Inbox()
+    inbox.accept("received.particles", _lazy(), urgent=False)
+    t = threading.Timer(0.1, inbox.accept, ("liveliness", LivelinessEvent("k", True, 0)))
+    t.start()
+    assert inbox.wait_urgent(30.0) is True  # woken by the event, not the 30 s timeout
+    assert len(inbox.drain()) == 2
+    assert inbox.wait_urgent(0.0) is False  # drained: nothing urgent left
+    t.join()
+
+
+def test_a_backlog_of_gossip_wakes_the_loop_and_a_partial_drain_keeps_it_awake():
+    inbox = Inbox(wake_backlog=5)
+    for i in range(4):
+        inbox.accept("received.particles", _lazy(i), urgent=False)
+    assert inbox.wait_urgent(0.0) is False
+    inbox.accept("received.particles", _lazy(4), urgent=False)
+    assert inbox.wait_urgent(0.0) is True
+    assert len(inbox.drain(2)) == 2
+    assert inbox.wait_urgent(0.0) is True  # 3 left: the loop turns again at once
+    assert len(inbox.drain()) == 3 and inbox.wait_urgent(0.0) is False
+
+
+def test_the_mesh_marks_gossip_lazy_and_commands_urgent():
+    from protocol.mesh import LAZY_KINDS
+
+    assert {"particles", "tiles", "state", "bearing"} <= LAZY_KINDS
+    assert not LAZY_KINDS & {"cmd/vehicle", "cmd/link", "cmd/mission", "ack"}

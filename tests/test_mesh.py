@@ -229,3 +229,21 @@ def test_two_processes_and_clean_exit():
     received = [r for r in inbox.drain() if isinstance(r, Received)]
     assert len(received) > 100
     assert all(r.message == particle_subset() for r in received)
+
+
+def test_gossip_waits_for_the_loops_turn_and_a_command_wakes_it(pair):
+    """Through real sessions: a particle subset is queued without waking wait_urgent();
+    a vehicle command wakes it at once (and both are then drained)."""
+    a, b = pair
+    inbox = Inbox()
+    b.subscribe(K.particles(), inbox)
+    for kx in K.commands_for("a1"):
+        b.subscribe(kx, inbox)
+    gossip = a.publisher(K.particles("a1", "pf-spread"))
+    assert until(lambda: len(inbox) > 0, action=lambda: gossip.put(particle_subset()))
+    assert inbox.wait_urgent(0.2) is False  # queued, but not woken by it
+    cmd = a.publisher(K.vehicle_command("a1"), command=True)
+    assert until(lambda: inbox.wait_urgent(0.0),
+                 action=lambda: cmd.put(VehicleCommand("c1", "a1", "stop")))
+    kinds = {type(r.message).__name__ for r in inbox.drain()}
+    assert {"ParticleSubset", "VehicleCommand"} <= kinds

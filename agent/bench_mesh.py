@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -52,16 +51,11 @@ from protocol.inbox import Inbox
 from protocol.keys import Keys
 from protocol.mesh import Mesh
 from protocol.messages import Message
+from protocol.ports import free_port
 
 AREA = Area(-150.0, -50.0, 150.0, 250.0)  # agent/examples: 300 m x 300 m
 AGENT_A, AGENT_B = np.array([-40.0, 0.0]), np.array([40.0, 0.0])
 TARGET = np.array([10.0, 60.0])
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _stats(ns: list[int]) -> str:
@@ -200,7 +194,7 @@ GOAL_TRANSPORT_OVER_BARE = 1.5
 def run(n: int = 300) -> dict:
     """Every figure of the benchmark as one dict (what ``--json`` prints)."""
     rng = np.random.default_rng(1)
-    port = _free_port()
+    port = free_port()
     keys = Keys("bench")
     spec_a = {"listen": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}
     spec_b = {"connect": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}

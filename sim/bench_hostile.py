@@ -22,6 +22,8 @@ import time
 import tracemalloc
 from pathlib import Path
 
+from protocol.ports import free_port
+
 MIB16 = 16 * 1024 * 1024
 
 
@@ -53,9 +55,7 @@ def vm_hwm_kb(pid: int) -> int:
 
 
 def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port()
 
 
 def _agent_config(root: Path, keys: Path, zport: int) -> Path:

@@ -49,6 +49,7 @@ from basestation.run_figure import run_figure
 from basestation.summary import summarize, table
 from basestation.web.hook import add_web_args, parse_web
 from protocol.linkspec import LinkSpec
+from protocol.ports import free_port
 from sim.doa_sim import SENSOR_CHOICES, LoopbackSensor
 from sim.faults import Fault, FaultInjector, assess, fault_table, parse_faults
 from sim.missions import vehicle_config, with_particles
@@ -87,13 +88,6 @@ class Fleet:
     procs: list[Proc] = field(default_factory=list)
     endpoints: dict[str, str] = field(default_factory=dict)
     keys: Path | None = None  # fleet keys directory (None: insecure bench mode)
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A port on 127.0.0.1 free right now (TCP or UDP)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _port_free(host: str, port: int) -> bool:

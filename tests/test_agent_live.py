@@ -49,6 +49,7 @@ from protocol.messages import (
     VehicleState,
 )
 from protocol.pki import credentials_in, init_ca, issue
+from protocol.ports import free_port
 from sim.bench_hostile import hostile_payloads, vm_hwm_kb
 from tests.fleetdoc import mission_doc
 
@@ -65,15 +66,7 @@ N_HOSTILE = 20
 
 
 def _free_ports(n: int, kind: int) -> list[int]:
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, kind)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
+    return [free_port(kind) for _ in range(n)]
 
 
 def _config(vid: str, zport: dict[str, int], mport: int, run_dir: Path, keys: Path) -> str:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ import pytest
 
 from protocol import CommandAck, Keys, LinkCommand, Mission, VehicleCommand
 from protocol.log import read_log, scan_log
+from protocol.ports import free_port
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,9 +27,7 @@ MISSION1 = ROOT / "sim" / "missions" / "mission1.toml"
 
 
 def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port()
 
 
 def _pfleet(*args: str, **kw) -> subprocess.Popen:

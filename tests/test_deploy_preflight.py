@@ -30,6 +30,7 @@ from agent.preflight import (
     is_own_endpoint,
     split_endpoint,
 )
+from protocol.ports import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 LAT, LON = 42.2935, -71.7480
@@ -108,9 +109,7 @@ def test_exit_code_and_endpoint_helpers() -> None:
 
 # ------------------------------------------------------------------------- real processes
 def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port(kind)
 
 
 def _config(tmp: Path, mport: int, zlisten: int, zpeer: int) -> Path:

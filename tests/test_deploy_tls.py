@@ -8,7 +8,6 @@ certificate is kept out.
 from __future__ import annotations
 
 import re
-import socket
 import subprocess
 import sys
 import threading
@@ -18,14 +17,13 @@ from pathlib import Path
 import zenoh
 
 from protocol.fleet_security import FleetSecurity
+from protocol.ports import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port()
 
 
 def _readme_keys_commands() -> list[list[str]]:

@@ -15,6 +15,7 @@ import pytest
 
 from protocol.disk import prune_runs
 from protocol.log import LogWriter, read_log, scan_log, segments
+from protocol.ports import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -159,14 +160,8 @@ def test_an_agent_started_on_a_full_disk_runs_without_a_log_and_says_so(tmp_path
     from protocol.mesh import Mesh
     from tests.test_agent_live import _config
 
-    ports = []
-    for _ in range(2):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            ports.append(s.getsockname()[1])
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        mport = s.getsockname()[1]
+    ports = [free_port(), free_port()]
+    mport = free_port(socket.SOCK_DGRAM)
     cfg = tmp_path / "a1.toml"
     text = _config("a1", {"a1": ports[0]}, mport, full_disk / "run", tmp_path / "keys")
     cfg.write_text(re.sub(r"keys_dir = .*", "insecure = true", text))  # plain TCP probe

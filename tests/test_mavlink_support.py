@@ -14,6 +14,7 @@ from pathlib import Path
 
 from agent.geo import LocalFrame
 from agent.mavlink.common import mavlink
+from protocol.ports import free_port
 
 LAT0, LON0 = 47.0, 8.0
 FRAME = LocalFrame(LAT0, LON0)
@@ -24,9 +25,7 @@ FAST = ["--time-scale", "10", "--max-speed", "3", "--cruise-speed", "3", "--acce
 
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port(socket.SOCK_DGRAM)
 
 
 class Sim:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
@@ -20,17 +19,12 @@ from protocol import Keys, ParticleSubset, VehicleCommand, encode
 from protocol.codec import to_wire
 from protocol.inbox import Inbox, LivelinessEvent, Received
 from protocol.mesh import Mesh, MeshConfigError, make_config
+from protocol.ports import free_port
 from protocol.samples import examples, particle_subset
 
 pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[1]
 K = Keys("test/pfleet")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture()

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 import time
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import pytest
 import zenoh
 
 from protocol.mesh import make_config
+from protocol.ports import free_port
 from protocol.reconnect import (
     CONNECT_RETRY,
     KEEP_ALIVE,
@@ -38,9 +38,7 @@ WANT = {"connect/retry": CONNECT_RETRY, "transport/link/tx/lease": LEASE_MS,
 
 
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port()
 
 
 def test_the_tuning_is_what_the_issue_measured() -> None:

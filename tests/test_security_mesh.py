@@ -9,7 +9,6 @@ a fleet certificate gets nothing, and that the installed Zenoh accepts every key
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 
@@ -21,6 +20,7 @@ from protocol.limits import ZENOH_RX_MAX_MESSAGE_SIZE
 from protocol.mesh import make_config
 from protocol.mesh_security import use_tls
 from protocol.pki import init_ca, issue
+from protocol.ports import free_port
 
 ROSTER = {"base": "base", "a1": "agent", "a2": "agent", "t": "target", "tool": "tool",
           "obs": "observer"}
@@ -28,9 +28,7 @@ P = "pfleet"
 
 
 def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port()
 
 
 @pytest.fixture(scope="module")

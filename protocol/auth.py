@@ -156,11 +156,9 @@ class ReplayGuard:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
-        with open(tmp, "w") as f:
-            json.dump(self.high, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        with open(tmp, "w") as f:  # atomic, survives a crash of the process; no fsync:
+            json.dump(self.high, f)  # one per new command blocked the loop (K = 16), and
+        os.replace(tmp, self.path)  # after a power cut the 30 s expiry has passed
 
 
 class SequenceCounter:

@@ -176,6 +176,8 @@ BAD = {
         "dtype": "<u4", "shape": [3], "data": np.array([0, 1, 10**9], "<u4").tobytes()}}),
     "duplicate tile": _pack({**to_wire(tile_message(3)), "indices": {
         "dtype": "<u4", "shape": [3], "data": np.array([4, 4, 5], "<u4").tobytes()}}),
+    "duplicate tile, unsorted": _pack({**to_wire(tile_message(3)), "indices": {
+        "dtype": "<u4", "shape": [3], "data": np.array([5, 4, 5], "<u4").tobytes()}}),
     "negative prob": _pack({**to_wire(tile_message(2)), "probs": {
         "dtype": "<f4", "shape": [2], "data": np.array([0.5, -0.1], "<f4").tobytes()}}),
     "probs/indices length": _pack({**to_wire(tile_message(3)), "probs": {
@@ -315,3 +317,11 @@ def test_arrays_are_read_only_and_a_callers_array_is_copied_but_wire_bytes_are_n
     with pytest.raises(ValueError):
         got.particles[0, 0] = 1.0
     assert got == m
+
+
+def test_tile_indices_in_any_order_are_valid_only_duplicates_are_not():
+    """Validation takes an O(n) path for sorted indices (what our grid sends) and sorts
+    only otherwise; the rule is the same either way."""
+    d = {**to_wire(tile_message(3)), "indices": {
+        "dtype": "<u4", "shape": [3], "data": np.array([5, 1, 3], "<u4").tobytes()}}
+    assert decode(_pack(d)).indices.tolist() == [5, 1, 3]

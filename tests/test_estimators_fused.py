@@ -229,3 +229,40 @@ def test_too_old_bearings_are_counted_not_applied():
                                          np.array([[50.0, 0.0, 2.0, 0.03]])))
     assert f.stale_bearings == 1
     np.testing.assert_array_equal(f.particles, before)
+
+
+def _old_batch(seq0: int, n: int, age_s: float, x: float) -> BearingBatch:
+    """``n`` bearings of one sender, numbered from ``seq0``, ``age_s`` old, taken at
+    (x, 0) towards the static target."""
+    d = _static(0) - np.array([x, 0.0])
+    obs = np.tile([x, 0.0, np.arctan2(d[1], d[0]), SIGMA], (n, 1))
+    return BearingBatch(np.arange(seq0, seq0 + n), np.full(n, age_s), obs)
+
+
+def test_one_steps_messages_from_many_senders_are_reprocessed_once():
+    """Issue 15: fifteen senders' late bearings in one step cost one rewind, not fifteen,
+    and file exactly the same bearings at the same steps as fifteen separate calls."""
+    batch, single = (make_estimator("pf-fused", {"sigma_deg": 1.5}, AREA,
+                                    np.random.default_rng(3)) for _ in range(2))
+    for f in (batch, single):
+        for _ in range(30):
+            f.predict(AGENTS[0])
+    msgs = [(f"a{j}", _old_batch(0, 3, 0.1 * (1 + j % 5), 10.0 + j)) for j in range(15)]
+    errs = batch.apply_consensus_batch(msgs)
+    for sender, payload in msgs:
+        single.apply_consensus(sender, payload)
+    assert errs == [None] * 15
+    assert batch._applied == single._applied
+    # the oldest bearings are 0.5 s old, of step k - 6 (one step of transit): steps
+    # k - 6 .. k reprocessed once
+    assert batch.replayed_steps == 7 < single.replayed_steps
+
+
+def test_a_bad_message_in_a_batch_is_refused_alone():
+    f = make_estimator("pf-fused", {"sigma_deg": 1.5}, AREA, np.random.default_rng(4))
+    for _ in range(5):
+        f.predict(AGENTS[0])
+    bad = BearingBatch(np.array([0]), np.array([-1.0]), np.zeros((1, 4)))
+    errs = f.apply_consensus_batch([("a1", bad), ("a2", _old_batch(0, 2, 0.1, 20.0))])
+    assert isinstance(errs[0], EstimatorInputError) and errs[1] is None
+    assert sum(len(v) for v in f._applied.values()) == 2

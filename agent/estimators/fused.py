@@ -238,15 +238,47 @@ class FusedParticleFilter:
         ``payload``: a :class:`BearingBatch` (checked by :func:`as_bearing_batch`;
         :class:`EstimatorInputError`, state untouched, if malformed).
         """
-        check_sender(sender)
-        b = as_bearing_batch(payload, self._plausible, self.dt)
+        err = self.apply_consensus_batch([(sender, payload)])[0]
+        if err is not None:
+            raise err
+
+    def apply_consensus_batch(self, messages) -> list[EstimatorInputError | None]:
+        """One step's messages in one pass: every new bearing of every message is filed
+        at its own step, then the cloud is reprocessed once, from the oldest step any of
+        them touches (or, if all are of this step, weighted once by them), so the cost
+        of a step's consensus does not grow with the number of senders (issue 15). One
+        entry per message: None, or the error that refused it (that message only)."""
+        out: list[EstimatorInputError | None] = []
+        k0: int | None = None
+        now: list[tuple[float, float, float, float]] = []
+        for sender, payload in messages:
+            try:
+                check_sender(sender)
+                b = as_bearing_batch(payload, self._plausible, self.dt)
+            except EstimatorInputError as e:
+                out.append(e)
+                continue
+            out.append(None)
+            k = self._file(sender, b, now)
+            if k is not None and k < self._k:
+                k0 = k if k0 is None else min(k0, k)
+        if k0 is not None:
+            self._replay_from(k0)
+        elif now:
+            self._p = self._weigh(self._p, now)
+        return out
+
+    def _file(self, sender: str, b: BearingBatch,
+              now: list[tuple[float, float, float, float]]) -> int | None:
+        """File ``b``'s new bearings at their steps (those of this step also in ``now``);
+        the oldest step touched, or None if nothing new and fresh."""
         seen = self._seen.setdefault(sender, {})
         if b.seq.size == 0:
-            return
+            return None
         known = np.fromiter(seen.keys(), dtype=np.int64, count=len(seen))
         new = ~np.isin(b.seq, known)
         if not new.any():
-            return
+            return None
         steps = self._k - 1 - np.rint(b.age / self.dt).astype(np.int64)
         np.minimum(steps, self._k, out=steps)
         oldest = max(1, self._k - self.history + 1)  # needs the snapshot of step k_b - 1
@@ -255,16 +287,15 @@ class FusedParticleFilter:
         for s, k in zip(b.seq[new].tolist(), steps[new].tolist(), strict=True):
             seen[s] = k
         if not fresh.any():
-            return
+            return None
         idx = np.flatnonzero(fresh)
         for i in idx[np.lexsort((b.seq[idx], steps[idx]))].tolist():
             x, y, th, s = b.obs[i].tolist()
             self._applied.setdefault(int(steps[i]), []).append((x, y, th, s))
         k0 = int(steps[fresh].min())
         if k0 == self._k:
-            self._p = self._weigh(self._p, [tuple(r) for r in b.obs[fresh].tolist()])
-        else:
-            self._replay_from(k0)
+            now.extend(tuple(r) for r in b.obs[fresh].tolist())
+        return k0
 
     def set_dropout(self, active: bool) -> None:
         """Dropout mode (the core: commanded, or no consensus for ``starved_after_s``).

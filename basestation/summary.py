@@ -93,6 +93,10 @@ def link_windows(run_dir: Path, agents: list[str], keys: Keys) -> list[tuple[flo
     return sorted(groups.values())
 
 
+#: real outages listed in the printed table (a starved K = 16 fleet had over a thousand)
+MAX_OUTAGES_PRINTED = 20
+
+
 def _inside(t: float, windows: list[tuple[float, float]]) -> bool:
     return any(a - WINDOW_SLACK_S <= t <= b + WINDOW_SLACK_S for a, b in windows)
 
@@ -211,8 +215,11 @@ def table(summary: dict[str, Any]) -> str:
     if summary.get("link_windows"):
         lines.append("link-loss windows (s from start): " + ", ".join(
             f"{a:.1f}-{'end' if b is None else f'{b:.1f}'}" for a, b in summary["link_windows"]))
-    if summary.get("real_outages"):
+    real = summary.get("real_outages") or []
+    if real:
+        more = len(real) - MAX_OUTAGES_PRINTED
         lines.append("real outages (s from start, sender>receiver): " + ", ".join(
             f"{o['link']} {o['start']:.1f}-" + ("end" if o["end"] is None else f"{o['end']:.1f}")
-            for o in summary["real_outages"]))
+            for o in real[:MAX_OUTAGES_PRINTED])
+            + (f", ... and {more} more (all {len(real)} in summary.json)" if more > 0 else ""))
     return "\n".join(lines)

@@ -45,3 +45,15 @@ def test_real_outages_per_directed_link_beside_the_commanded_windows(tmp_path):
     assert s["real_outages"] == [{"link": "a1>a2", "start": 10.0, "end": 30.0, "length": 20.0}]
     assert s["link_windows"] == [[40.0, 45.0]]
     assert "real outages (s from start, sender>receiver): a1>a2 10.0-30.0" in table(s)
+
+
+def test_the_printed_table_lists_at_most_twenty_real_outages():
+    """A starved fleet can have a thousand silences: the table names the first 20 and
+    how many more summary.json holds."""
+    from basestation.summary import MAX_OUTAGES_PRINTED, table
+
+    rows = [{"link": f"a{i}>a1", "start": float(i), "end": i + 1.5, "length": 1.5}
+            for i in range(MAX_OUTAGES_PRINTED + 7)]
+    text = table({"rows": [], "real_outages": rows})
+    assert "a0>a1 0.0-1.5" in text and f"a{MAX_OUTAGES_PRINTED}>a1" not in text
+    assert f"... and 7 more (all {MAX_OUTAGES_PRINTED + 7} in summary.json)" in text

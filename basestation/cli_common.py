@@ -1,13 +1,12 @@
-"""Shared command-line pieces of the base-station tools: Zenoh options and signals."""
+"""Shared command-line pieces of the base-station tools: Zenoh, security and fleet.json
+options (signals: :func:`protocol.shell.stop_on_signals`)."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
 import json
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -105,18 +104,3 @@ def use_fleet_info(args: argparse.Namespace, info: dict[str, Any]) -> None:
     if args.keys is None and not args.insecure:  # a loopback run's throwaway fleet keys
         args.keys = info.get("keys")
         args.insecure = bool(info.get("insecure", False))
-
-
-def stop_event() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (main thread only); ``ev.signum`` says which
-    (Ctrl-C exits 130, SIGTERM 0)."""
-    ev = threading.Event()
-    ev.signum = None  # type: ignore[attr-defined]
-
-    def handler(signum: int, _frame: Any) -> None:
-        ev.signum = signum  # type: ignore[attr-defined]
-        ev.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return ev

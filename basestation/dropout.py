@@ -11,20 +11,27 @@ base station runs, it hears the commands and the acks, records them in its
 With ``--run-dir`` this tool also writes ``RUN_DIR/dropout-<unix time>.mcap``, and a
 loopback run's ``RUN_DIR/fleet.json`` supplies the endpoints to connect to.
 
+A small subclass of the process shell (:class:`protocol.shell.Process`): mail in (acks),
+one timer (what is due, signed and recorded), monotonic scheduling, the process
+timeline for time stamps and the remaining duration, clean shutdown (Ctrl-C still
+reports who acknowledged and closes the log).
+
 Exit status: 0 when every receiver acknowledged, 1 when some did not (they are
-named), 2 on bad arguments.
+named), 2 on bad arguments, 130 after Ctrl-C.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import signal
 import sys
-import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
-from agent.clitools import add_log_level, deprecated_alias, setup_logging
+from agent.clitools import EXIT_INTERRUPTED, add_log_level, deprecated_alias, setup_logging
 from agent.mission import MissionError, parse_links
 from basestation.cli_common import (
     add_security_args,
@@ -36,6 +43,10 @@ from basestation.cli_common import (
 )
 from basestation.tracker import Entry, Outbox, receivers
 from protocol import CommandAck, Keys, LinkCommand, MessageError, validate_link_spec
+from protocol.inbox import Inbox
+from protocol.shell import Process, stop_on_signals
+
+log = logging.getLogger("pfleet.dropout")
 
 
 def _floats(text: str, n_min: int, n_max: int, what: str) -> list[float]:
@@ -110,13 +121,87 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def run(args: argparse.Namespace) -> int:
-    """Send, wait for acks, report; returns the exit code."""
-    setup_logging(args.log_level)
-    from protocol.inbox import Inbox
-    from protocol.log import LogWriter
-    from protocol.mesh import Mesh
+class Dropout(Process):
+    """One ``pfleet dropout``: the shell's loop sends a :class:`protocol.LinkCommand` to
+    each receiving agent, re-sends it (remaining duration, signed) every 0.5 s until that
+    agent acknowledges or ``timeout`` s pass, and records what it sent and heard."""
 
+    def __init__(self, spec: dict[str, Any], action: str, keys: Keys, security: Any,
+                 zenoh: dict[str, Any], ids: list[str], timeout: float,
+                 run_dir: Path | None, **shell: Any) -> None:
+        super().__init__("dropout", "tool", inbox=Inbox(), logger=log, **shell)
+        self.spec, self.action, self.keys, self.security = spec, action, keys, security
+        self.zenoh, self.ids, self.timeout, self.run_dir = zenoh, ids, timeout, run_dir
+        self.tag = f"dropout-{self.clock.now_ns() // 10**6 % 10**10}"
+        self.outbox = Outbox(resend_s=0.5, retry_s=1.0)
+        self.targets: list[str] = []
+
+    def on_open(self, stack: ExitStack) -> None:
+        if self.run_dir is not None:
+            self.open_log(stack, self.run_dir / f"{self.tag}.mcap",
+                          {"process": "dropout", "spec": json.dumps(self.spec)})
+        self.open_mesh(stack, self.security.zenoh_config(self.zenoh), self.keys)
+        self.mesh.subscribe(self.keys.ack(), self.inbox)
+        agents = self.ids or self._agents_alive()
+        self.targets = receivers(self.spec["links"], agents)
+        now = self.clock.time()
+        dur = self.spec["duration"]
+        end = now + dur if dur is not None else None
+        for a in self.targets:
+            cid = f"{self.tag}.{a}"
+
+            def build(now: float, cid: str = cid) -> LinkCommand:
+                left = None if end is None else max(end - now, 0.001)
+                return LinkCommand(cid, {**self.spec, "duration": left}, self.action)
+
+            self.outbox.put(Entry(a, cid, self.keys.link_command(a), build,
+                                  f"{self.action} {self.spec['model']}", expires=end))
+        self.duration = self.timeout  # from now on (the discovery above is not counted)
+        self.every(0.05, self._send, "send")
+
+    def _agents_alive(self) -> list[str]:
+        self.stop.wait(0.5)  # let the session connect before asking who is there
+        alive = self.mesh.alive(self.keys.liveliness("*", "agent"), timeout=1.5)
+        return sorted({self.keys.parse(k).owner for k in alive})
+
+    def _send(self, t_ns: int) -> None:
+        now = t_ns / 1e9
+        for key, msg in self.outbox.due(now):
+            self.publish(key, self.security.sign_command(msg, now), t_ns, command=True,
+                         record_failed=False)
+
+    def on_mail(self, item: Any) -> None:
+        msg = getattr(item, "message", None)
+        if not isinstance(msg, CommandAck):
+            return
+        if self.security.check_ack(item.payload, msg) is not None:
+            return  # not signed by the vehicle it names: ignored
+        self.record(item.key, item.payload, item.recv_time_ns)
+        self.outbox.ack(msg, self.clock.time())
+
+    def on_poll(self) -> None:
+        if not self.outbox.pending_any():
+            self.stop.set()  # every receiver acknowledged (or none to address)
+
+    def report(self) -> int:
+        """Print one line per receiver; 0 if every one acknowledged, else 1."""
+        spec, bad = self.spec, []
+        for a in self.targets:
+            e = self.outbox.entries.get((a, f"{self.tag}.{a}"))
+            if e is not None and e.ok:
+                print(f"{a}: acknowledged {self.action} {spec['model']} on "
+                      f"{','.join(spec['links'])}"
+                      + (f" for {spec['duration']:g} s" if spec["duration"] else ""))
+            else:
+                bad.append(a)
+                why = f"refused: {e.detail}" if e is not None and e.ok is False else "no ack"
+                print(f"{a}: NOT acknowledged ({why})")
+        return 1 if bad else 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Send, wait for acks, report; returns the exit code (130 after Ctrl-C)."""
+    setup_logging(args.log_level)
     try:
         spec = build_spec(args) if not args.clear else validate_link_spec(
             {"links": list(_links(args)), "model": "dropout"}, "dropout")
@@ -130,70 +215,17 @@ def run(args: argparse.Namespace) -> int:
                               Path(args.run_dir) if args.run_dir else None, "pfleet dropout")
     if security is None:
         return 2
-    action = "clear" if args.clear else "apply"
-    t_start = time.time()
-    tag = f"dropout-{int(t_start * 1000) % 10**10}"
-    log = None
-    if args.run_dir:
-        Path(args.run_dir).mkdir(parents=True, exist_ok=True)
-        log = LogWriter(Path(args.run_dir) / f"{tag}.mcap",
-                        metadata={"process": "dropout", "spec": json.dumps(spec)})
-    try:
-        with Mesh(security.zenoh_config(zenoh_spec(args)), keys) as mesh:
-            inbox = Inbox()
-            mesh.subscribe(keys.ack(), inbox)
-            if args.ids:
-                agents = [a for a in args.ids.split(",") if a]
-            else:
-                time.sleep(0.5)  # let the session connect before asking who is there
-                agents = sorted({keys.parse(k).owner for k in
-                                 mesh.alive(keys.liveliness("*", "agent"), timeout=1.5)})
-            targets = receivers(spec["links"], agents)
-            if not targets:
-                print("pfleet dropout: no receiving agent found (is the fleet running? "
-                      "try --connect / --run-dir / --ids)", file=sys.stderr)
-                return 1
-            end = time.time() + spec["duration"] if spec["duration"] is not None else None
-            ob = Outbox(resend_s=0.5, retry_s=1.0)
-            for a in targets:
-                cid = f"{tag}.{a}"
-
-                def build(now: float, cid=cid) -> LinkCommand:
-                    left = None if end is None else max(end - now, 0.001)
-                    return LinkCommand(cid, {**spec, "duration": left}, action)
-
-                ob.put(Entry(a, cid, keys.link_command(a), build, f"{action} {spec['model']}",
-                             expires=end))
-            pubs: dict[str, Any] = {}
-            deadline = time.time() + args.timeout
-            while time.time() < deadline and ob.pending_any():
-                for key, msg in ob.due(time.time()):
-                    pub = pubs.get(key) or pubs.setdefault(key, mesh.publisher(key, True))
-                    data = pub.put(security.sign_command(msg))
-                    if log:
-                        log.write(key, data)
-                for item in inbox.drain():
-                    if isinstance(getattr(item, "message", None), CommandAck):
-                        if security.check_ack(item.payload, item.message) is not None:
-                            continue  # not signed by the vehicle it names: ignored
-                        if log:
-                            log.write(item.key, item.payload, log_time_ns=item.recv_time_ns)
-                        ob.ack(item.message, time.time())
-                inbox.wait(0.05)
-            results = {a: ob.entries.get((a, f"{tag}.{a}")) for a in targets}
-    finally:
-        if log:
-            log.close()
-    bad = []
-    for a, e in results.items():
-        if e is not None and e.ok:
-            print(f"{a}: acknowledged {action} {spec['model']} on {','.join(spec['links'])}"
-                  + (f" for {spec['duration']:g} s" if spec["duration"] else ""))
-        else:
-            bad.append(a)
-            why = f"refused: {e.detail}" if e is not None and e.ok is False else "no ack"
-            print(f"{a}: NOT acknowledged ({why})")
-    return 1 if bad else 0
+    got: list[int] = []
+    tool = Dropout(spec, "clear" if args.clear else "apply", keys, security, zenoh_spec(args),
+                   [a for a in (args.ids or "").split(",") if a], args.timeout,
+                   Path(args.run_dir) if args.run_dir else None, stop=stop_on_signals(got))
+    tool.run()
+    if not tool.targets:
+        print("pfleet dropout: no receiving agent found (is the fleet running? "
+              "try --connect / --run-dir / --ids)", file=sys.stderr)
+        return 1
+    rc = tool.report()
+    return EXIT_INTERRUPTED if signal.SIGINT in got else rc
 
 
 def main(argv: list[str] | None = None) -> int:

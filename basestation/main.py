@@ -1,23 +1,32 @@
 """`pfleet base --mission FILE.toml`: mission control, link-loss injection, live view, recording.
 
-The imperative shell around the pure parts: :class:`basestation.tracker.CommandTracker`
-(what to send, reliably), :class:`basestation.monitor.Monitor` (what the fleet looks
-like) and :func:`basestation.view.render` (the screen). One Zenoh session; Zenoh
-callbacks only enqueue (protocol.mesh / protocol.inbox); one main loop at ~20 Hz:
+A small subclass of the process shell (:class:`protocol.shell.Process`: the loop,
+monotonic timers, publish-and-record, counters, Health, the run log that survives a
+full disk, clean shutdown) around the pure parts: :class:`basestation.tracker.
+CommandTracker` (what to send, reliably), :class:`basestation.monitor.Monitor` (what
+the fleet looks like) and :func:`basestation.view.render` (the screen). One Zenoh
+session; Zenoh callbacks only enqueue (protocol.mesh / protocol.inbox). What it does:
 
-1. drain the inbox: record every sample to ``RUN_DIR/base.mcap`` (exact payloads,
-   topics = key expressions; liveliness and rejected payloads under ``local/...``),
-   update the monitor, feed acks, states and liveliness to the tracker;
-2. ``tracker.tick(now)``: publish (and record) the commands due;
-3. about once a second, publish its own Health (``P/base/health``: the inbox counters,
-   the peer tracker's view of real outages (``protocol/peers.py``: ``peers`` and its
-   counters, events under ``local/peer`` and ``local/transport``), and a time stamp
-   peers' ``pfleet preflight`` measures its clock offset against) and redraw the view.
+* **mail** (:meth:`BaseStation.handle`): record every sample to ``RUN_DIR/base.mcap``
+  (exact payloads, topics = key expressions; liveliness and rejected payloads under
+  ``local/...``), update the monitor, feed acks, states and liveliness to the tracker;
+* **tick** every :data:`LOOP_S`: ``tracker.tick(now)``: sign, publish and record the
+  commands due; the silence watch; the web view;
+* **health** every :data:`HEALTH_S` (``P/base/health``): the shell's counters (inbox,
+  log, clock), the peer tracker's view of real outages (``protocol/peers.py``: ``peers``
+  and its counters, events under ``local/peer`` and ``local/transport``), why it is
+  degraded (``status``: log, clock) and a time stamp peers' ``pfleet preflight``
+  measures its clock offset against; **view** every ``--view-every`` s.
 
-SIGINT/SIGTERM stop the loop; the session and the log are closed within 2 s. The
-mission clock (plans, dropout schedule ``start``) starts when every listed vehicle has
-acknowledged the mission, or ``--start-timeout`` seconds (30) after this process
-started; the view names what it waits for, or that it started on the timeout.
+Time: timers run on the monotonic clock; ``now`` (commands, the mission clock, Health,
+records) is the process timeline of :class:`protocol.clock.Clock`, so a step of the
+system clock neither stops the re-sends nor moves the mission clock (tested through
+``PFLEET_CLOCK_CONTROL``). SIGINT/SIGTERM stop the loop; the session and the log are
+closed within 2 s. The mission clock (plans, dropout schedule ``start``) starts when
+every listed vehicle has acknowledged the mission, or ``--start-timeout`` seconds (30)
+after this process started; the view names what it waits for, or that it started on
+the timeout. A run directory that cannot be written is not an error: the base station
+runs without a log and says so (stderr, Health ``status.log``, its view).
 """
 
 from __future__ import annotations
@@ -25,11 +34,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import shutil
 import signal
 import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -40,15 +49,17 @@ from basestation.cli_common import (
     add_security_args,
     add_zenoh_args,
     fleet_security,
-    stop_event,
     zenoh_spec,
 )
 from basestation.monitor import Monitor
 from basestation.tracker import START_TIMEOUT_S, CommandTracker
 from basestation.view import ViewInput, render, tty_frame
 from basestation.web.hook import WebHook, add_web_args
-from protocol import Health, Keys, LinkCommand, Message
+from protocol import Health, Keys, LinkCommand
+from protocol.disk import add_disk_args, check_disk_args, log_policy, prune_from_args
+from protocol.inbox import Inbox, LivelinessEvent, TransportChange
 from protocol.peers import PeerWatch
+from protocol.shell import EXIT_CONFIG, Process, stop_on_signals
 from protocol.topics import BASE_EVENTS, BASE_LIVELINESS, BASE_REJECTED
 
 logger = logging.getLogger("pfleet.base")
@@ -94,69 +105,76 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add_web_args(p)
     add_zenoh_args(p)
     add_security_args(p)
-    return p.parse_args(argv)
+    add_disk_args(p)
+    args = p.parse_args(argv)
+    check_disk_args(p, args)
+    return args
 
 
-class _Publishers:
-    """Declared command publishers by key (commands: reliable, blocking, high priority)."""
-
-    def __init__(self, mesh: Any) -> None:
-        self.mesh = mesh
-        self.pubs: dict[str, Any] = {}
-
-    def put(self, key: str, msg: Message) -> bytes:
-        pub = self.pubs.get(key)
-        if pub is None:
-            pub = self.pubs[key] = self.mesh.publisher(key, command=True)
-        return pub.put(msg)
+class MeshOpenError(Exception):
+    """The Zenoh session could not be opened (a configuration error: exit 2)."""
 
 
-class BaseStation:
-    """The loop state of one base-station run (the shell; logic lives in the pure parts)."""
+class BaseStation(Process):
+    """One base-station run: mail, tick, health and view of the shell (the logic lives in
+    the pure parts). ``now`` arguments are seconds of the process timeline."""
 
-    def __init__(self, mission: Any, mesh: Any, log: Any, keys: Keys, inbox: Any,
-                 t0: float, view: str, view_every: float, security: Any = None,
-                 start_timeout_s: float = START_TIMEOUT_S) -> None:
-        self.mission = mission
-        self.security = security
-        self.auth_counters: dict[str, int] = {}
-        self.mesh, self.log, self.keys, self.inbox = mesh, log, keys, inbox
+    #: Health keeps the inbox's own counter names (``received.*``, ``rejected.*``)
+    inbox_prefix = ""
+
+    def __init__(self, mission: Any, keys: Keys, inbox: Inbox | None = None,
+                 t0: float | None = None, view: str = "none", view_every: float = VIEW_S,
+                 security: Any = None, start_timeout_s: float = START_TIMEOUT_S, *,
+                 log: Any = None, zenoh: dict[str, Any] | None = None, run_dir: Path | None = None,
+                 web: WebHook | None = None, log_policy: dict[str, Any] | None = None,
+                 **shell: Any) -> None:
+        super().__init__("base", "base", inbox=inbox, logger=logger, **shell)
+        self.mission, self.keys, self.security = mission, keys, security
+        self.log = log  # opened by on_open for a real run (tests hand one in)
+        self.zenoh, self.run_dir, self.web = zenoh, run_dir, web
+        self.log_policy = dict(log_policy or {})
+        t0 = self.clock.time() if t0 is None else t0
         self.tracker = CommandTracker(mission, t0, run_tag=f"b{int(t0) % 100000}",
                                       start_timeout_s=start_timeout_s)
         self.monitor = Monitor(target=mission.target.id)
-        self.pubs = _Publishers(mesh)
         self.view, self.view_every = view, view_every
-        self.next_view = t0 + 1.0
-        self.next_health = t0
-        self.health_pub: Any = None
         self.external: dict[str, tuple[float, float, dict[str, Any], str]] = {}
         self.clock_logged = False
         self.events: list[str] = []
-        self.peers = PeerWatch("base", keys, lambda name, data, t_ns: self.log.write(
-            f"local/{name}", data, log_time_ns=t_ns))  # real outages: protocol/peers.py
+        self.peers = PeerWatch("base", keys, lambda name, data, t_ns: self.record(
+            f"local/{name}", data, t_ns))  # real outages: protocol/peers.py
         self.silent: set[str] = set()
         #: ids a key may name: the mission's vehicles, the base station, "all" (anything
         #: else is refused before it can grow a table, the log's channel list included)
         self.roster = frozenset(v.id for v in mission.vehicles) | {"base", "all"}
-        self.refused = 0
-        self.web: WebHook | None = None
+
+    @property
+    def auth_counters(self) -> dict[str, int]:
+        """``auth.bad_<what>.<reason>``: acks and heard link commands thrown away."""
+        return {k: v for k, v in self.counters.snapshot().items() if k.startswith("auth.")}
 
     def note(self, text: str, level: int = logging.INFO) -> None:
         """An event: logged (stderr / journald) and kept for the views."""
         logger.log(level, "%s", text)
-        self.events.append(f"{time.strftime('%H:%M:%S')} {text}")
+        self._event(text)
+
+    def _event(self, text: str) -> None:
+        stamp = time.strftime("%H:%M:%S", time.localtime(self.clock.time()))
+        self.events.append(f"{stamp} {text}")
         del self.events[:-50]
+
+    # ------------------------------------------------------------------ mail
+    def on_mail(self, item: Any) -> None:
+        self.handle(item, self.clock.time())
 
     def handle(self, item: Any, now: float) -> None:
         """One inbox item: record it and fold it into the picture."""
-        from protocol.inbox import LivelinessEvent, TransportChange
-
         self.peers.on_item(item, int(now * 1e9))
         if isinstance(item, TransportChange):
             return
         if isinstance(item, LivelinessEvent):
-            self.log.write(BASE_LIVELINESS, {"key": item.key, "alive": item.alive},
-                           log_time_ns=item.recv_time_ns)
+            self.record(BASE_LIVELINESS, {"key": item.key, "alive": item.alive},
+                        item.recv_time_ns)
             info = item.info
             if info is not None and info.kind == "alive":
                 self.monitor.on_alive(info.owner, item.alive)
@@ -166,24 +184,22 @@ class BaseStation:
             return
         owner = self.keys.parse(item.key)
         if owner is not None and owner.owner not in self.roster:
-            self.refused += 1  # Health: refused.not_in_roster
+            self.counters.inc("refused.not_in_roster")
             return
         if item.message is None:
-            self.log.write(BASE_REJECTED, {"key": item.key, "error": item.error or "",
-                                              "size": len(item.payload)},
-                           log_time_ns=item.recv_time_ns)
+            self.record(BASE_REJECTED, {"key": item.key, "error": item.error or "",
+                                        "size": len(item.payload)}, item.recv_time_ns)
             self.monitor.on_reject(item.key, item.error or "")
             logger.debug("rejected payload on %s: %s", item.key, item.error)
             return
-        self.log.write(item.key, item.payload, log_time_ns=item.recv_time_ns)
+        self.record(item.key, item.payload, item.recv_time_ns)
         msg = item.message
         self.monitor.on_message(item.key, msg, now)
         if self.web is not None:
             self.web.on_message(item.key, msg, now)
-        info = self.keys.parse(item.key)
-        kind = info.kind if info else ""
+        kind = owner.kind if owner else ""
         if kind == "ack":
-            if self._forged_ack(item, msg):
+            if self._unverified("ack", item, msg):
                 return
             self.tracker.on_ack(msg, now)
         elif kind == "state":
@@ -191,10 +207,6 @@ class BaseStation:
         elif (kind == "cmd/link" and isinstance(msg, LinkCommand)
               and not self._unverified("link", item, msg)):
             self._external_link(msg, now)
-
-    def _forged_ack(self, item: Any, msg: Any) -> bool:
-        """Count and drop an ack that is not signed by the vehicle it names; True if so."""
-        return self._unverified("ack", item, msg)
 
     def _unverified(self, what: str, item: Any, msg: Any) -> bool:
         """Count (``auth.bad_<what>.<reason>``) and drop an ack not signed by the vehicle it
@@ -206,11 +218,10 @@ class BaseStation:
         if reason is None:
             return False
         k = f"auth.bad_{what}.{reason}"
-        self.auth_counters[k] = self.auth_counters.get(k, 0) + 1
-        if self.auth_counters[k] in (1, 10, 100, 1000):
+        self.counters.inc(k)
+        if self.counters.get(k) in (1, 10, 100, 1000):
             who = msg.sender if what == "ack" else msg.command_id
-            self.events.append(f"{time.strftime('%H:%M:%S')} {what} {who} thrown away: "
-                               f"{reason}")
+            self._event(f"{what} {who} thrown away: {reason}")
         return True
 
     def _external_link(self, msg: LinkCommand, now: float) -> None:
@@ -228,30 +239,24 @@ class BaseStation:
         self.note(f"link command {group} heard: {msg.spec['model']} on "
                   f"{','.join(msg.spec['links'])}" + (f" for {dur:g} s" if dur else ""))
 
+    # ------------------------------------------------------------------ timers
     def tick(self, now: float) -> None:
-        """Publish what is due; redraw the view when it is time."""
-        for key, msg in self.tracker.tick(now):
-            with contextlib.suppress(Exception):  # a failed put is retried by the tracker
-                if self.security is not None:
-                    msg = self.security.sign_command(msg, now)
-                data = self.pubs.put(key, msg)
-                self.log.write(key, data)
+        """Publish (signed) and record what is due; events; silences; the web view."""
+        t_ns = int(now * 1e9)
+        for key, msg in self.tracker.tick(now):  # a failed put is retried by the tracker
+            if self.security is not None:
+                msg = self.security.sign_command(msg, now)
+            self.publish(key, msg, t_ns, command=True, record_failed=False)
         if self.tracker.started is not None and not self.clock_logged:
             self.clock_logged = True
-            self.log.write(BASE_EVENTS, {"event": "clock", "time": self.tracker.started,
-                                          "reason": self.tracker.start_reason})
+            self.record(BASE_EVENTS, {"event": "clock", "time": self.tracker.started,
+                                      "reason": self.tracker.start_reason}, t_ns)
         for e in self.tracker.outbox.log:
             self.note(e, logging.WARNING if " refused " in e else logging.INFO)
         self.tracker.outbox.log.clear()
         self.watch_silence(now)
         if self.web is not None:
             self.web.tick(self, now)
-        if now >= self.next_health:
-            self.next_health = now + HEALTH_S
-            self.publish_health(now)
-        if self.view != "none" and now >= self.next_view:
-            self.next_view = now + self.view_every
-            self.draw(now)
 
     def watch_silence(self, now: float) -> None:
         """Log a vehicle going silent, being heard again, or never heard after 10 s."""
@@ -271,18 +276,14 @@ class BaseStation:
                 self.silent.discard(v.id)
                 self.note(f"{v.id} heard again")
 
-    def publish_health(self, now: float) -> None:
-        """The base station's Health: what it has heard, counted by the inbox."""
-        if self.health_pub is None:
-            self.health_pub = self.mesh.publisher(self.keys.health("base"))
-        counters, peers = self.peers.health(int(now * 1e9))
+    def publish_health(self, t_ns: int) -> None:
+        """The base station's Health: the shell's counters, real outages, why degraded."""
+        peer_counters, peers = self.peers.health(t_ns)
         insecure = bool(self.security and self.security.insecure)
-        msg = Health(process="base", role="base", time=now,
-                     counters={**self.inbox.counters(), **counters, **self.auth_counters,
-                               "refused.not_in_roster": self.refused},
-                     peers=peers, insecure=insecure)
-        with contextlib.suppress(Exception):  # telemetry: the next one follows in 1 s
-            self.log.write(self.keys.health("base"), self.health_pub.put(msg))
+        msg = Health(process="base", role="base", time=t_ns / 1e9,
+                     counters={**self.health_counters(), **peer_counters},
+                     peers=peers, insecure=insecure, status=self.health_status())
+        self.publish(self.keys.health("base"), msg, t_ns)
 
     def frame(self, now: float) -> str:
         """The current live-view frame."""
@@ -296,7 +297,7 @@ class BaseStation:
             tuple(self.events), mission_version=self.tracker.version,
             clock_note=self.tracker.clock_note(now),
             insecure=bool(self.security and self.security.insecure),
-            security_counters=dict(self.auth_counters)))
+            security_counters=self.auth_counters))
 
     def draw(self, now: float) -> None:
         text = self.frame(now) + (f"web view: {self.web.url}\n" if self.web else "")
@@ -306,20 +307,54 @@ class BaseStation:
             sys.stdout.write(text + "=" * 40 + "\n")
         sys.stdout.flush()
 
+    # ------------------------------------------------------------------ shell hooks
+    def on_open(self, stack: ExitStack) -> None:
+        if self.web is not None:
+            stack.callback(self.web.close)
+        try:
+            conf = self.zenoh if self.security is None else self.security.zenoh_config(
+                self.zenoh)
+            self.open_mesh(stack, conf, self.keys)
+        except Exception as e:  # MeshConfigError, or zenoh's own error types
+            raise MeshOpenError(f"cannot open the Zenoh session: {e}") from e
+        assert self.run_dir is not None
+        m, t0 = self.mission, self.tracker.t0
+        meta = {"process": "base", "role": "base", "mission": m.name, "t0": repr(t0),
+                "prefix": self.keys.prefix, "agents": ",".join(v.id for v in m.agents)}
+        self.open_log(stack, self.run_dir / "base.mcap", meta, **self.log_policy)
+        mesh, keys = self.mesh, self.keys
+        mesh.declare_token(keys.liveliness("base", "base"))
+        mesh.subscribe(keys.everything(), self.inbox)
+        mesh.watch_liveliness(keys.liveliness(), self.inbox)
+        mesh.watch_transports(self.inbox)
+        where = self.log.path if self.log is not None else f"NOTHING ({self.log_status})"
+        self.note(f"mission {m.name} started: {len(m.vehicles)} vehicles, "
+                  f"{len(m.dropouts)} scheduled link-loss windows, recording to {where}")
+        self.record(BASE_EVENTS, {"event": "start", "t0": t0, "mission": m.name,
+                                  "dropouts": [list(map(str, (d.start, d.duration)))
+                                               for d in m.dropouts]})
+        self.every(LOOP_S, lambda t_ns: self.tick(t_ns / 1e9), "tick")
+        self.every(HEALTH_S, self.publish_health, "health")
+        if self.view != "none":
+            self.every(self.view_every, lambda t_ns: self.draw(t_ns / 1e9), "view",
+                       first_s=1.0)
+
+    def on_stopping(self) -> None:
+        self.record(BASE_EVENTS, {"event": "stop", "time": self.clock.time()})
+        if self.view != "none":
+            self.draw(self.clock.time())
+        self.note("stopped")
+
 
 def run(args: argparse.Namespace) -> int:
     """Run until stopped; returns the exit code (0, 2 bad input, 130 Ctrl-C)."""
-    from protocol.inbox import Inbox
-    from protocol.log import LogWriter
-    from protocol.mesh import Mesh, MeshConfigError
-
     try:
         mission = load(args.mission)
         if args.agents is not None:
             mission = with_agents(mission, args.agents)
     except MissionError as e:
         print(f"pfleet base: {e}", file=sys.stderr)
-        return 2
+        return EXIT_CONFIG
     if args.check:
         print(f"{args.mission}: ok (mission {mission.name}: {len(mission.agents)} agent(s), "
               f"filters {', '.join(f.name for f in mission.agent.filters)})")
@@ -334,62 +369,35 @@ def run(args: argparse.Namespace) -> int:
         view = "tty" if sys.stdout.isatty() else "none"
     setup_logging(args.log_level, view)
     run_dir = Path(args.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with contextlib.suppress(shutil.SameFileError):
-        shutil.copyfile(args.mission, run_dir / "mission.toml")
-    stop = stop_event()
-    keys = Keys(prefix)
+    try:  # a full or unwritable disk is not an error: the log says so (protocol.shell)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with contextlib.suppress(shutil.SameFileError):
+            shutil.copyfile(args.mission, run_dir / "mission.toml")
+        prune_from_args(run_dir, args)
+    except OSError as e:
+        logger.error("pfleet base: cannot write %s: %s", run_dir, e)
+    got: list[int] = []
+    stop = stop_on_signals(got)
     try:  # before the mission clock starts: serving the page costs the mission no time
         web = WebHook.start(args.web, mission, controls=True, default=args.web_default)
     except (OSError, ValueError) as e:
         print(f"pfleet base: {e}", file=sys.stderr)
-        return 2
-    t0 = time.time()
-    deadline = t0 + args.duration if args.duration is not None else None
-    meta = {"process": "base", "role": "base", "mission": mission.name, "t0": repr(t0),
-            "prefix": prefix, "agents": ",".join(v.id for v in mission.agents)}
-    security = fleet_security(args, "base", prefix, Path(args.run_dir), "pfleet base")
+        return EXIT_CONFIG
+    security = fleet_security(args, "base", prefix, run_dir, "pfleet base")
     if security is None:
-        return 2
-    try:
-        mesh_cm = Mesh(security.zenoh_config(zenoh_spec(args)), keys)
-    except (MeshConfigError, Exception) as e:  # zenoh raises its own error types
-        print(f"pfleet base: cannot open the Zenoh session: {e}", file=sys.stderr)
         if web is not None:
             web.close()
-        return 2
-    # under pfleet loopback a restarted base station continues its log (protocol.shell)
-    append = os.environ.get("PFLEET_LOG_APPEND") == "1"
-    with mesh_cm as mesh, LogWriter(run_dir / "base.mcap", metadata=meta, append=append) as log:
-        inbox = Inbox(keep_rejected=True)
-        mesh.declare_token(keys.liveliness("base", "base"))
-        mesh.subscribe(keys.everything(), inbox)
-        mesh.watch_liveliness(keys.liveliness(), inbox)
-        mesh.watch_transports(inbox)
-        base = BaseStation(mission, mesh, log, keys, inbox, t0, view, args.view_every,
-                           security, args.start_timeout)
-        base.web = web
-        base.note(f"mission {mission.name} started: {len(mission.vehicles)} vehicles, "
-                  f"{len(mission.dropouts)} scheduled link-loss windows, recording to "
-                  f"{run_dir / 'base.mcap'}")
-        log.write(BASE_EVENTS, {"event": "start", "t0": t0, "mission": mission.name,
-                                 "dropouts": [list(map(str, (d.start, d.duration)))
-                                              for d in mission.dropouts]})
-        while not stop.is_set():
-            now = time.time()
-            if deadline is not None and now >= deadline:
-                break
-            for item in inbox.drain(2000):
-                base.handle(item, time.time())
-            base.tick(time.time())
-            inbox.wait(LOOP_S)
-        log.write(BASE_EVENTS, {"event": "stop", "time": time.time()})
-        if base.web is not None:
-            base.web.close()
-        if view != "none":
-            base.draw(time.time())
-        base.note("stopped")
-    return EXIT_INTERRUPTED if getattr(stop, "signum", None) == signal.SIGINT else 0
+        return EXIT_CONFIG
+    base = BaseStation(mission, Keys(prefix), Inbox(keep_rejected=True), None, view,
+                       args.view_every, security, args.start_timeout, stop=stop,
+                       duration=args.duration, zenoh=zenoh_spec(args), run_dir=run_dir,
+                       web=web, log_policy=log_policy(args))
+    try:
+        base.run()
+    except MeshOpenError as e:  # the web view is closed on the way out (on_open)
+        print(f"pfleet base: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    return EXIT_INTERRUPTED if signal.SIGINT in got else 0
 
 
 def setup_logging(level: str | None, view: str) -> None:

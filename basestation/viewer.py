@@ -27,7 +27,6 @@ from basestation.cli_common import (
     add_zenoh_args,
     fleet_info,
     fleet_security,
-    stop_event,
     use_fleet_info,
     zenoh_spec,
 )
@@ -36,6 +35,7 @@ from basestation.monitor import Monitor
 from basestation.web.hook import WebHook, add_web_args
 from basestation.web.picture import Frame
 from protocol import CommandAck, Keys, LinkCommand
+from protocol.shell import stop_on_signals
 
 #: default address: next to a base station's 8765 on the same host
 DEFAULT_VIEW_WEB = "127.0.0.1:8766"
@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     security = fleet_security(args, args.id, keys.prefix, None, "pfleet view")
     if security is None:
         return 2
-    stop = stop_event()
+    stop = stop_on_signals()
     try:
         web = WebHook.start(args.web, mission, controls=False, name="pfleet view",
                             default=args.web_default)

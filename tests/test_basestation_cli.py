@@ -50,8 +50,10 @@ def _peer(listen: int, connect: int | None = None):
 
 
 def _serve(mesh, vid: str, role: str, seconds: float, ack_ok: bool = True,
-           ack_first_only_after: float = 0.0):
-    """Act as vehicle process ``vid`` for ``seconds``: ack commands; returns what came."""
+           ack_first_only_after: float = 0.0, on_first=None):
+    """Act as vehicle process ``vid`` for ``seconds``: ack commands (only those received
+    ``ack_first_only_after`` s after the first one; ``on_first()`` runs at the first);
+    returns what came (seconds after the first, key, message)."""
     from protocol.inbox import Inbox
 
     keys = mesh.keys
@@ -60,10 +62,14 @@ def _serve(mesh, vid: str, role: str, seconds: float, ack_ok: bool = True,
         mesh.subscribe(k, inbox)
     mesh.declare_token(keys.liveliness(vid, role))
     ack_pub = mesh.publisher(keys.ack(vid), command=True)
-    got, t_end, t0 = [], time.time() + seconds, time.time()
+    got, t_end, t0 = [], time.time() + seconds, None
     while time.time() < t_end:
         for item in inbox.drain():
             msg = item.message
+            if t0 is None:
+                t0 = time.time()
+                if on_first is not None:
+                    on_first()
             got.append((time.time() - t0, item.key, msg))
             if time.time() - t0 < ack_first_only_after:
                 continue
@@ -76,15 +82,21 @@ def _serve(mesh, vid: str, role: str, seconds: float, ack_ok: bool = True,
 
 
 def test_base_resends_until_acked_records_and_stops_on_sigterm(tmp_path: Path) -> None:
+    """... and its re-sends go on through a -1 h step of its system clock (emulated through
+    its own clock source, protocol/clock.py: the machine's clock is untouched)."""
     pb, pv = _port(), _port()
     run = tmp_path / "run"
+    clock = tmp_path / "clock"
     base = _pfleet("base", "--mission", str(MISSION1), "--run-dir", str(run), "--view", "plain",
                    "--listen", f"tcp/127.0.0.1:{pb}", "--connect", f"tcp/127.0.0.1:{pv}",
-                   "--no-multicast-scouting", "--start-timeout", "0")
+                   "--no-multicast-scouting", "--start-timeout", "0",
+                   env={**os.environ, "PFLEET_CLOCK_CONTROL": str(clock)})
     try:
         with _peer(pv) as mesh:
-            # the vehicle ignores everything for 2.5 s, then acks
-            got = _serve(mesh, "t", "target", 5.0, ack_first_only_after=2.5)
+            # the vehicle ignores everything for 2.5 s after the first command, then acks;
+            # the base station's clock steps back 1 h at that first command
+            got = _serve(mesh, "t", "target", 6.0, ack_first_only_after=2.5,
+                         on_first=lambda: clock.write_text("-3600"))
         t_kill = time.time()
         base.send_signal(signal.SIGTERM)
         out, err = base.communicate(timeout=10)
@@ -99,7 +111,9 @@ def test_base_resends_until_acked_records_and_stops_on_sigterm(tmp_path: Path) -
     assert cmds[0][1].kind == "waypoints" and cmds[0][1].target == "t"
     before = [t for t, _ in cmds if t < 2.5]
     after = [t for t, _ in cmds if t > 3.6]  # acked at ~2.5 s: quiet from then on
-    assert len(before) >= 2 and after == []
+    # re-sent every 1 s: at ~1 s and ~2 s, the second after the step was seen (the clock
+    # source re-reads its control file at most once a second)
+    assert len(before) >= 3 and before[-1] > 1.5 and after == []
     assert all(m.command_id == cmds[0][1].command_id for _, m in cmds)
     # recorded: its own commands and the acks it heard; the log is complete
     info = scan_log(run / "base.mcap")
@@ -111,8 +125,12 @@ def test_base_resends_until_acked_records_and_stops_on_sigterm(tmp_path: Path) -
     assert "mission mission1" in out and "1/2 wpts x5 ok" in out
     # its own Health, about 1 Hz over the ~5 s run (peers' preflight reads its clock)
     health = [r.message for r in read_log(run / "base.mcap", ["pfleet/base/health"])]
-    assert 3 <= len(health) <= 8 and all(h.role == "base" for h in health)
+    assert 3 <= len(health) <= 9 and all(h.role == "base" for h in health)
     assert health[-1].counters.get("received.ack", 0) >= 1
+    # the step was seen, counted once and reported; the time stamps kept the timeline
+    assert health[-1].counters["clock.steps"] == 1 and "-3600" in health[-1].status["clock"]
+    times = [h.time for h in health]
+    assert times == sorted(times) and abs(times[-1] - time.time()) < 30
 
 
 def test_dropout_cli_reaches_agents_and_reports_acks(tmp_path: Path) -> None:

@@ -79,12 +79,12 @@ def test_the_base_station_refuses_ids_outside_the_mission_roster(tmp_path):
 
     m = load(Path(__file__).resolve().parents[1] / "sim" / "missions" / "mission1.toml")
     with LogWriter(tmp_path / "base.mcap") as log:
-        base = BaseStation(m, None, log, Keys("pfleet"), Inbox(), 0.0, "none", 1.0)
+        base = BaseStation(m, Keys("pfleet"), Inbox(), 0.0, log=log)
         state = next(x for x in examples() if x.TYPE == "vehicle_state")
         for i in range(500):  # a flood of made-up ids
             msg = type(state)(**{**vars(state), "vehicle": f"x{i}"})
             base.handle(Received(f"pfleet/x{i}/state", encode(msg), msg, 0), 0.0)
-        assert base.refused == 500 and base.monitor.states == {}
+        assert base.counters.get("refused.not_in_roster") == 500 and base.monitor.states == {}
         ok = type(state)(**{**vars(state), "vehicle": "a1"})
         base.handle(Received("pfleet/a1/state", encode(ok), ok, 0), 0.0)
         assert set(base.monitor.states) == {"a1"}

@@ -38,7 +38,7 @@ def _base(keys, insecure=False):
     m = load(MISSION1)
     sec = FleetSecurity("base", m.prefix, None if insecure else keys, None, insecure,
                         command_sequence=True)
-    return BaseStation(m, None, _Log(), Keys(m.prefix), Inbox(), 0.0, "none", 1.0, security=sec)
+    return BaseStation(m, Keys(m.prefix), Inbox(), 0.0, security=sec, log=_Log())
 
 
 def test_only_acks_signed_by_the_named_vehicle_count(keys):

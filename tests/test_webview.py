@@ -240,7 +240,7 @@ def test_base_station_logs_silences(caplog):
     from protocol import Keys
 
     m = load(MISSION)
-    base = BaseStation(m, None, None, Keys(), None, 0.0, "none", 1.0)
+    base = BaseStation(m, Keys(), None, 0.0)
     caplog.set_level(logging.INFO, logger="pfleet.base")
     base.monitor.on_message("k", _state("a1", "agent", 1.0, 0.0, 0.0), 1.0)
     base.watch_silence(2.0)

@@ -7,8 +7,9 @@ is up (every vehicle process and the base station has opened its log; the run's
 ==================  =========================================================  ==========
 KIND                what happens                                               ARG
 ==================  =========================================================  ==========
-``kill:P``          SIGKILL process P (a vehicle id or ``base``)               -
-``stop:P:S``        SIGSTOP P, SIGCONT after S s (a hung process)              S (5)
+``kill:P``          SIGKILL process P (a vehicle id, ``base``, or ``sim-V``:   -
+                    vehicle V's simulator)
+``stop:P:S``        SIGSTOP P, SIGCONT after S s (a hung process; P as kill)   S (5)
 ``autopilot:V:S``   cut V's autopilot link for S s (SIGSTOP its vehicle sim)   S (5)
 ``clock:P:S``       step P's system clock by S s (through its own clock source S (-3600)
                     ``PFLEET_CLOCK_CONTROL``; the machine's clock is untouched)
@@ -27,8 +28,12 @@ The run's ``summary.json`` gets ``faults``: one row per fault with ``recovery_s`
   to P's next own publication in its log (estimates for an agent, state for the
   target, health for the base); for a kill, records lost = P's publications that the
   base station heard (``base.mcap``) in the 3 s before the kill but that P's own log
-  lacks (a SIGSTOP and a clean SIGTERM lose nothing by design; the base station's own
-  loss on a kill has no independent witness and is not measured);
+  lacks; for a kill of the base station, the agents' estimates of the 3 s before it
+  (since its last start) that ``base.mcap`` lacks (an upper bound: one still in flight
+  counts too). A SIGSTOP and a clean SIGTERM lose nothing by design;
+* kill / stop of a vehicle simulator ``sim-V``: recovery = from the kill (the SIGCONT)
+  to V's first fresh state after its autopilot link went stale (None if it never did:
+  the simulator was back within ``mavlink.stale_after_s``);
 * autopilot: recovery = from the link's return to V's first fresh (non-stale) state;
 * clock: recovery = the longest gap in P's publications in the 3 s after the step,
   minus one nominal period (0 = it never missed a beat); flood: the same over the
@@ -92,6 +97,8 @@ def parse_faults(text: str, names: list[str]) -> tuple[Fault, ...]:
         elif not target:
             raise ValueError(f"{where}: {kind} needs a target process")
         allowed = names + (["all"] if kind == "disk" else [])
+        if kind in ("kill", "stop"):
+            allowed = names + [f"sim-{n}" for n in names if n != "base"]
         if kind in ("autopilot", "flood"):
             allowed = [n for n in names if n != "base"]
         if target not in allowed:
@@ -260,7 +267,10 @@ def assess(rows: list[dict[str, Any]], run_dir: Path, prefix: str,
         name, kind = r["target"], r["kind"]
         t0_ns, t1_ns = int(r["time"] * 1e9), int(r["end"] * 1e9)
         role = roles.get(name, "agent")
-        if kind in ("kill", "stop", "restart-base", "clock", "flood") and name in roles:
+        if kind in ("kill", "stop") and name.startswith("sim-"):
+            r["recovery_s"] = _link_back(run_dir / f"{name[4:]}.mcap",
+                                         f"{prefix}/{name[4:]}/state", t1_ns)
+        elif kind in ("kill", "stop", "restart-base", "clock", "flood") and name in roles:
             own = _own_topic(prefix, name, role)
             times = sorted(x.log_time_ns for x in recs(name) if own(x.topic))
             if kind in ("clock", "flood"):
@@ -278,6 +288,8 @@ def assess(rows: list[dict[str, Any]], run_dir: Path, prefix: str,
                 heard = [x for x in recs("base") if own(x.topic)
                          and t0_ns - 3 * 10**9 <= x.log_time_ns <= t0_ns]
                 r["records_lost"] = sum(1 for x in heard if x.payload not in mine)
+            elif kind == "kill":
+                r["records_lost"] = _base_lost(recs, roles, prefix, t0_ns)
         elif kind == "autopilot":
             key = f"{prefix}/{name}/state"
             fresh = [x.log_time_ns for x in read_log(run_dir / f"{name}.mcap", [key])
@@ -303,6 +315,45 @@ def assess(rows: list[dict[str, Any]], run_dir: Path, prefix: str,
             r["recovery_s"] = round(max(rec), 3) if rec else None
         out.append(r)
     return out
+
+
+def _link_back(path: Path, key: str, t_ns: int) -> float | None:
+    """Seconds from ``t_ns`` to the vehicle's first fresh state after a stale one."""
+    from protocol.log import read_log
+
+    if not path.exists():
+        return None
+    stale_seen = False
+    for x in read_log(path, [key]):
+        if x.message is None or x.log_time_ns <= t_ns:
+            continue
+        if x.message.stale:
+            stale_seen = True
+        elif stale_seen:
+            return round((x.log_time_ns - t_ns) / 1e9, 3)
+    return None
+
+
+def _base_lost(recs: Callable[[str], list[Any]], roles: dict[str, str], prefix: str,
+               t0_ns: int) -> int:
+    """Agents' estimates of the 3 s before the base station's kill (and after its last
+    start) that its log lacks."""
+    import msgpack
+
+    from protocol.topics import BASE_EVENTS
+
+    base = recs("base")
+    starts = [x.log_time_ns for x in base if x.topic == BASE_EVENTS and x.log_time_ns <= t0_ns
+              and msgpack.unpackb(x.payload).get("event") == "start"]
+    since = max([t0_ns - 3 * 10**9, *starts[-1:]])
+    heard = {x.payload for x in base}
+    lost = 0
+    for n, role in roles.items():
+        if role == "agent":
+            own = _own_topic(prefix, n, role)
+            lost += sum(1 for x in recs(n) if own(x.topic) and since <= x.log_time_ns <= t0_ns
+                        and x.payload not in heard)
+    return lost
 
 
 def fault_table(rows: list[dict[str, Any]]) -> str:

@@ -504,8 +504,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "one that keeps crashing (default with --faults)")
     p.add_argument("--faults", default=None, metavar="SPEC",
                    help="scheduled faults 'T:KIND[:TARGET[:ARG]];...' (T s after the fleet is up): "
-                        "kill:P, stop:P:S, autopilot:V:S, clock:P:S, restart-base, "
-                        "disk:P|all:S, flood:V:S (see docs/faults.md)")
+                        "kill:P, stop:P:S (P: a vehicle id, base, or sim-V: V's simulator), "
+                        "autopilot:V:S, clock:P:S, restart-base, disk:P|all:S, flood:V:S "
+                        "(see docs/faults.md)")
     return p.parse_args(argv)
 
 

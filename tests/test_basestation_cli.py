@@ -9,6 +9,7 @@ TCP, unsigned); the secure paths are tests/test_agent_live.py and test_security_
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -127,8 +128,11 @@ def test_base_resends_until_acked_records_and_stops_on_sigterm(tmp_path: Path) -
     health = [r.message for r in read_log(run / "base.mcap", ["pfleet/base/health"])]
     assert 3 <= len(health) <= 9 and all(h.role == "base" for h in health)
     assert health[-1].counters.get("received.ack", 0) >= 1
-    # the step was seen, counted once and reported; the time stamps kept the timeline
-    assert health[-1].counters["clock.steps"] == 1 and "-3600" in health[-1].status["clock"]
+    # the step was seen and reported (about -1 h: a shared VM's clock may step by a few
+    # seconds by itself, test_loopback_faults.py); the time stamps kept the timeline
+    assert health[-1].counters["clock.steps"] >= 1
+    step = float(re.search(r"stepped ([-+0-9.]+) s", health[-1].status["clock"]).group(1))
+    assert abs(step + 3600) < 30
     times = [h.time for h in health]
     assert times == sorted(times) and abs(times[-1] - time.time()) < 30
 

@@ -116,7 +116,8 @@ def test_fault_spec_is_validated():
     assert [(x.at, x.kind, x.target, x.arg) for x in f] == [
         (1.0, "kill", "a1", None), (4.0, "clock", "a2", -3600.0), (9.0, "disk", "all", 2.0)]
     assert parse_faults("3:restart-base", names)[0].target == "base"
+    assert parse_faults("2:kill:sim-t;3:stop:sim-a1:1", names)[0].target == "sim-t"
     for bad in ("x:kill:a1", "1:explode:a1", "1:kill:a9", "1:autopilot:base:3", "1:stop:a1:0",
-                "1:kill"):
+                "1:kill", "1:kill:sim-base", "1:clock:sim-a1", "1:disk:sim-a1"):
         with pytest.raises(ValueError):
             parse_faults(bad, names)

@@ -1,20 +1,26 @@
-"""Integration: one loopback fleet (real processes) survives every fault of ``--faults``.
+"""Integration: one loopback fleet (real processes) survives every fault of ``--faults``,
+all in the same run (issue 12's "Done": SIGKILL of any process, the loss of the base
+station, a clock step, a full disk and a flood, together).
 
 One mission-1 run (2 agents, the target, 3 vehicle sims, the base station) with
-``--faults`` (seconds after the fleet is up): SIGKILL a1 (0 s), a -1 h system-clock
-step of a2 through its own clock source (4 s), a1's autopilot link cut while a2's disk
-is full (8 s), the base station and a1's peers hung (SIGSTOP, 13 s) long enough for
-a1's lost-link action (the mission says 3 s), a base-station restart while a2 is
-flooded with bad and oversized payloads (19 s). Faults
-on one process never overlap, so each recovery is measured alone. Each test below
-checks one property on the run's logs and summary (shared fixture: one run).
+``--faults`` (seconds after the fleet is up): SIGKILL a1 and a -1 h system-clock step
+of a2 through its own clock source, while the base station restarts (0 s); a2's disk
+full while its vehicle simulator is SIGKILLed (4 s); the target SIGKILLed (5 s); the
+base station SIGKILLed while a1's autopilot link is cut and a2 is flooded with bad and
+oversized payloads (8 s); the base station and a1's peers hung (SIGSTOP, 14 s) long
+enough for a1's lost-link action (the mission says 3 s); a -1 h clock step of the base
+station (20 s). Faults on one process never overlap, so each recovery is measured
+alone. Each test below checks one property on the run's logs and summary (shared
+fixture: one run).
 """
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -26,10 +32,15 @@ from tests.test_loopback import RMSE_BOUND_M, _gone, _pids
 pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[1]
-FAULTS = ("0:kill:a1;4:clock:a2:-3600;8:autopilot:a1:3;8:disk:a2:3;"
-          "13:stop:a2:5;13:stop:t:5;13:stop:base:5;19:restart-base;19:flood:a2:3")
-#: estimates: 3 filters x 10 Hz; one second of them is the "at most one second lost" bound
-EST_PER_S = 30
+FAULTS = ("0:kill:a1;0:clock:a2:-3600;0:restart-base;4:disk:a2:3;4:kill:sim-a2;5:kill:t;"
+          "8:kill:base;8:autopilot:a1:3;8:flood:a2:3;14:stop:a2:5;14:stop:t:5;14:stop:base:5;"
+          "20:clock:base:-3600")
+#: estimates: mission 1's filters x 10 Hz; one second of them is the "at most one second
+#: lost" bound
+EST_PER_S = 10 * (ROOT / "sim" / "missions" / "mission1.toml").read_text().count(
+    "[[agents.filters]]")
+#: the target's state: 5 Hz
+STATE_PER_S = 5
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +52,7 @@ def run(tmp_path_factory) -> tuple[Path, dict, subprocess.CompletedProcess]:
     rd = root / "run"
     p = subprocess.run(
         [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", str(mission),
-         "--duration", "38", "--run-dir", str(rd), "--view", "none", "--seed", "4",
+         "--duration", "25", "--run-dir", str(rd), "--view", "none", "--seed", "4",
          "--dropout-schedule", "none", "--faults", FAULTS,
          "--insecure"],  # the flood joins as an outsider: plain TCP (TLS keeps it out)
         cwd=ROOT, capture_output=True, text=True, timeout=150)
@@ -53,47 +64,54 @@ def _faults(summary: dict) -> dict[str, dict]:
     return {f["fault"]: f for f in summary["faults"]}
 
 
-def _health(rd: Path, who: str) -> list[Health]:
-    return [r.message for r in read_log(rd / "base.mcap", [f"pfleet/{who}/health"])
+def _health(rd: Path, who: str, log: str = "base") -> list[Health]:
+    """``who``'s Health as heard by the base station (or as recorded in ``log``)."""
+    return [r.message for r in read_log(rd / f"{log}.mcap", [f"pfleet/{who}/health"])
             if r.message is not None]
 
 
 def test_the_fleet_restarts_what_died_and_leaves_nothing_behind(run):
     rd, s, p = run
-    assert s["outcome"] == "done" and s["restarts"] == {"a1": 1, "base": 1}
-    assert s["gave_up"] == {}
+    assert s["outcome"] == "done" and s["gave_up"] == {}
+    assert s["restarts"] == {"a1": 1, "t": 1, "sim-a2": 1, "base": 2}
     assert all(_gone(pid) for pid in _pids(rd).values())
-    assert "4:clock:a2:-3600" in p.stdout and "recovery s" in p.stdout
+    assert "0:clock:a2:-3600" in p.stdout and "recovery s" in p.stdout
     # the restarted processes continued their logs in a new segment (nothing overwritten)
-    assert len(segments(rd / "a1.mcap")) == 2 and len(segments(rd / "base.mcap")) == 2
+    assert [len(segments(rd / f"{n}.mcap")) for n in ("a1", "t", "base")] == [2, 2, 3]
 
 
 def test_every_fault_recovers_in_bounded_time(run):
     _rd, s, _p = run
     f = _faults(s)
     # restart: 1 s backoff + a cold start of Python, Zenoh and the filters (~3 s here)
-    assert f["0:kill:a1"]["recovery_s"] < 8.0
-    assert f["19:restart-base:base"]["recovery_s"] < 8.0
-    assert f["4:clock:a2:-3600"]["recovery_s"] < 0.5  # never missed more than a beat
+    for kill in ("0:kill:a1", "5:kill:t", "8:kill:base", "0:restart-base:base"):
+        assert f[kill]["recovery_s"] < 8.0, kill
+    # the simulator is back (1 s backoff + a cold start) before or soon after the agent's
+    # link goes stale (2 s): None = it never went stale
+    assert f["4:kill:sim-a2"]["recovery_s"] is None or f["4:kill:sim-a2"]["recovery_s"] < 8.0
+    assert f["0:clock:a2:-3600"]["recovery_s"] < 0.5  # never missed more than a beat
+    assert f["20:clock:base:-3600"]["recovery_s"] < 0.5  # its Health: 1 Hz, never late
     assert f["8:autopilot:a1:3"]["recovery_s"] < 2.0
-    assert f["8:disk:a2:3"]["recovery_s"] < 2.0  # the log retries every 1 s
-    assert f["13:stop:a2:5"]["recovery_s"] < 1.0
-    assert f["19:flood:a2:3"]["recovery_s"] < 0.5  # a flood never stalls the agent
+    assert f["4:disk:a2:3"]["recovery_s"] < 2.0  # the log retries every 1 s
+    assert f["14:stop:a2:5"]["recovery_s"] < 1.0 and f["14:stop:base:5"]["recovery_s"] < 2.0
+    assert f["8:flood:a2:3"]["recovery_s"] < 0.5  # a flood never stalls the agent
 
 
 def test_at_most_one_second_of_records_lost_per_fault(run):
     rd, s, _p = run
     f = _faults(s)
     assert f["0:kill:a1"]["records_lost"] <= EST_PER_S  # the log flushes every 0.5 s
+    assert f["5:kill:t"]["records_lost"] <= STATE_PER_S
+    assert f["8:kill:base"]["records_lost"] <= 2 * EST_PER_S  # both agents' estimates
     # a full disk loses what is written while it is full, plus at most one second
     # ... while it is full and until the next retry (1 s), plus at most one second
-    t_disk = f["8:disk:a2:3"]["time"]
+    t_disk = f["4:disk:a2:3"]["time"]
     times = [r.log_time_ns / 1e9 for r in read_log(rd / "a2.mcap", decode_messages=False)]
     rate = sum(1 for t in times if t_disk - 3 <= t < t_disk) / 3.0  # records/s just before
-    assert 0 < f["8:disk:a2:3"]["records_lost"] <= rate * (3.0 + 1.0 + 1.0)
+    assert 0 < f["4:disk:a2:3"]["records_lost"] <= rate * (3.0 + 1.0 + 1.0)
     h = _health(rd, "a2")
     assert any("log" in x.status for x in h) and h[-1].status.get("log") is None
-    assert h[-1].counters["log.lost"] == f["8:disk:a2:3"]["records_lost"]
+    assert h[-1].counters["log.lost"] == f["4:disk:a2:3"]["records_lost"]
 
 
 def test_a_clock_step_neither_stops_nor_reorders_the_agent(run):
@@ -102,17 +120,25 @@ def test_a_clock_step_neither_stops_nor_reorders_the_agent(run):
     times = [r.message.time for r in ests if isinstance(r.message, Estimate)]
     assert times == sorted(times) and len(times) > 100
     gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
-    t_step = _faults(_s)["4:clock:a2:-3600"]["time"]
+    t_step = _faults(_s)["0:clock:a2:-3600"]["time"]
     # the 3 s after the step (the disk fills 4 s later): no beat missed
     assert max(g for g, t in zip(gaps, times[1:], strict=True)
                if t_step - 1 < t < t_step + 3) < 0.5
-    h = _health(rd, "a2")
-    assert h[-1].counters["clock.steps"] == 1 and "clock" in h[-1].status
+    # seen and reported, by a2 and by the base station, whose Health kept the timeline's
+    # stamps. (A shared VM's clock may also step by itself, by a few seconds, when the
+    # host pauses it: seen once here by every process, so the step is checked as
+    # "about -1 h" and counted as "at least once".)
+    for who in ("a2", "base"):
+        h = [x for x in _health(rd, who) if x.counters.get("clock.steps")]
+        assert h and h[-1].counters["clock.steps"] >= 1, who
+        step = float(re.search(r"stepped ([-+0-9.]+) s", h[-1].status["clock"]).group(1))
+        assert abs(step + 3600) < 30, (who, h[-1].status)
+        assert abs(h[-1].time - time.time()) < 600  # not an hour behind
 
 
 def test_stale_autopilot_means_no_bearings_and_health_says_why(run):
     rd, s, _p = run
-    h = _health(rd, "a1")
+    h = _health(rd, "a1", "a1")  # its own record: the base station was down meanwhile
     assert any("autopilot" in x.status for x in h)
     assert h[-1].counters["bearings.unused_stale_pose"] > 0
     # from the cut on: a (re)started a1 may also see a stale pose for a moment before its
@@ -125,12 +151,22 @@ def test_stale_autopilot_means_no_bearings_and_health_says_why(run):
 
 def test_silence_of_base_and_peers_makes_the_vehicle_hold_then_resume(run):
     rd, s, _p = run
-    t_fault = _faults(s)["13:stop:a2:5"]["time"]
+    t_fault = _faults(s)["14:stop:a2:5"]["time"]
     events = [r.log_time_ns / 1e9 for r in read_log(rd / "a1.mcap", ["local/a1/lost_link"])]
     assert len(events) == 1 and 3.0 <= events[0] - t_fault <= 5.5
     # its own record of its Health (the base station was hung meanwhile)
-    own = [r.message for r in read_log(rd / "a1.mcap", ["pfleet/a1/health"])]
-    assert any("links" in h.status for h in own if h is not None)
+    assert any("links" in h.status for h in _health(rd, "a1", "a1"))
+
+
+def test_a_killed_vehicle_simulator_comes_back_and_its_agent_uses_it_again(run):
+    rd, s, _p = run
+    f = _faults(s)
+    t_kill, t_stop = f["4:kill:sim-a2"]["time"], f["14:stop:a2:5"]["time"]
+    # restarted after 1 s, a cold start of ~1-3 s: fresh states from 5 s on, until a2
+    # itself is stopped (its own link is stale for a moment after it resumes)
+    states = [r.message for r in read_log(rd / "a2.mcap", ["pfleet/a2/state"])
+              if r.message is not None and t_kill + 5.0 < r.log_time_ns / 1e9 < t_stop]
+    assert len(states) > 10 and not any(x.stale for x in states)
 
 
 def test_a_flood_is_rejected_and_counted(run):

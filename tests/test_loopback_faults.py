@@ -3,15 +3,17 @@ all in the same run (issue 12's "Done": SIGKILL of any process, the loss of the 
 station, a clock step, a full disk and a flood, together).
 
 One mission-1 run (2 agents, the target, 3 vehicle sims, the base station) with
-``--faults`` (seconds after the fleet is up): SIGKILL a1 and a -1 h system-clock step
-of a2 through its own clock source, while the base station restarts (0 s); a2's disk
-full while its vehicle simulator is SIGKILLed (4 s); the target SIGKILLed (5 s); the
-base station SIGKILLed while a1's autopilot link is cut and a2 is flooded with bad and
-oversized payloads (8 s); the base station and a1's peers hung (SIGSTOP, 14 s) long
-enough for a1's lost-link action (the mission says 3 s); a -1 h clock step of the base
-station (20 s). Faults on one process never overlap, so each recovery is measured
-alone. Each test below checks one property on the run's logs and summary (shared
-fixture: one run).
+``--faults`` (seconds after the fleet is up): a -1 h system-clock step of a2 through its
+own clock source, SIGKILL of a1 and a base-station restart (0 s); SIGKILL of the target
+(3 s); a2's disk full while its vehicle simulator is SIGKILLed (4 s); the base station
+SIGKILLed while a1's autopilot link is cut and a1 is flooded with bad and oversized
+payloads (6 s); the base station and a1's peers hung (SIGSTOP, 12 s) long enough for
+a1's lost-link action (the mission says 3 s). Restarts are staggered (a cold start
+costs a core for a few seconds). Faults whose recovery is measured on the same
+records never overlap, so each recovery is measured alone. Each test below checks one
+property on the run's logs and summary (shared fixture: one run). (The base station's
+own clock step is tests/test_basestation_cli.py's: here each of its restarts would
+re-anchor its timeline on the stepped clock.)
 """
 
 from __future__ import annotations
@@ -32,9 +34,9 @@ from tests.test_loopback import RMSE_BOUND_M, _gone, _pids
 pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[1]
-FAULTS = ("0:kill:a1;0:clock:a2:-3600;0:restart-base;4:disk:a2:3;4:kill:sim-a2;5:kill:t;"
-          "8:kill:base;8:autopilot:a1:3;8:flood:a2:3;14:stop:a2:5;14:stop:t:5;14:stop:base:5;"
-          "20:clock:base:-3600")
+# (same-time faults are injected in this order: restart-base waits for the old process)
+FAULTS = ("0:clock:a2:-3600;0:kill:a1;0:restart-base;3:kill:t;4:disk:a2:3;4:kill:sim-a2;"
+          "6:kill:base;6:autopilot:a1:3;6:flood:a1:3;12:stop:a2:5;12:stop:t:5;12:stop:base:5")
 #: estimates: mission 1's filters x 10 Hz; one second of them is the "at most one second
 #: lost" bound
 EST_PER_S = 10 * (ROOT / "sim" / "missions" / "mission1.toml").read_text().count(
@@ -52,7 +54,7 @@ def run(tmp_path_factory) -> tuple[Path, dict, subprocess.CompletedProcess]:
     rd = root / "run"
     p = subprocess.run(
         [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", str(mission),
-         "--duration", "25", "--run-dir", str(rd), "--view", "none", "--seed", "4",
+         "--duration", "19", "--run-dir", str(rd), "--view", "none", "--seed", "4",
          "--dropout-schedule", "none", "--faults", FAULTS,
          "--insecure"],  # the flood joins as an outsider: plain TCP (TLS keeps it out)
         cwd=ROOT, capture_output=True, text=True, timeout=150)
@@ -84,25 +86,24 @@ def test_every_fault_recovers_in_bounded_time(run):
     _rd, s, _p = run
     f = _faults(s)
     # restart: 1 s backoff + a cold start of Python, Zenoh and the filters (~3 s here)
-    for kill in ("0:kill:a1", "5:kill:t", "8:kill:base", "0:restart-base:base"):
+    for kill in ("0:kill:a1", "3:kill:t", "6:kill:base", "0:restart-base:base"):
         assert f[kill]["recovery_s"] < 8.0, kill
     # the simulator is back (1 s backoff + a cold start) before or soon after the agent's
     # link goes stale (2 s): None = it never went stale
     assert f["4:kill:sim-a2"]["recovery_s"] is None or f["4:kill:sim-a2"]["recovery_s"] < 8.0
     assert f["0:clock:a2:-3600"]["recovery_s"] < 0.5  # never missed more than a beat
-    assert f["20:clock:base:-3600"]["recovery_s"] < 0.5  # its Health: 1 Hz, never late
-    assert f["8:autopilot:a1:3"]["recovery_s"] < 2.0
+    assert f["6:autopilot:a1:3"]["recovery_s"] < 2.0
     assert f["4:disk:a2:3"]["recovery_s"] < 2.0  # the log retries every 1 s
-    assert f["14:stop:a2:5"]["recovery_s"] < 1.0 and f["14:stop:base:5"]["recovery_s"] < 2.0
-    assert f["8:flood:a2:3"]["recovery_s"] < 0.5  # a flood never stalls the agent
+    assert f["12:stop:a2:5"]["recovery_s"] < 1.0 and f["12:stop:base:5"]["recovery_s"] < 2.0
+    assert f["6:flood:a1:3"]["recovery_s"] < 0.5  # a flood never stalls the agent
 
 
 def test_at_most_one_second_of_records_lost_per_fault(run):
     rd, s, _p = run
     f = _faults(s)
     assert f["0:kill:a1"]["records_lost"] <= EST_PER_S  # the log flushes every 0.5 s
-    assert f["5:kill:t"]["records_lost"] <= STATE_PER_S
-    assert f["8:kill:base"]["records_lost"] <= 2 * EST_PER_S  # both agents' estimates
+    assert f["3:kill:t"]["records_lost"] <= STATE_PER_S
+    assert f["6:kill:base"]["records_lost"] <= 2 * EST_PER_S  # both agents' estimates
     # a full disk loses what is written while it is full, plus at most one second
     # ... while it is full and until the next retry (1 s), plus at most one second
     t_disk = f["4:disk:a2:3"]["time"]
@@ -118,22 +119,20 @@ def test_a_clock_step_neither_stops_nor_reorders_the_agent(run):
     rd, _s, _p = run
     ests = [r for r in read_log(rd / "a2.mcap", ["pfleet/a2/filter/pf/estimate"])]
     times = [r.message.time for r in ests if isinstance(r.message, Estimate)]
-    assert times == sorted(times) and len(times) > 100
+    assert times == sorted(times) and len(times) > 60  # 10 Hz, minus the hang and the disk
     gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
     t_step = _faults(_s)["0:clock:a2:-3600"]["time"]
     # the 3 s after the step (the disk fills 4 s later): no beat missed
     assert max(g for g, t in zip(gaps, times[1:], strict=True)
                if t_step - 1 < t < t_step + 3) < 0.5
-    # seen and reported, by a2 and by the base station, whose Health kept the timeline's
-    # stamps. (A shared VM's clock may also step by itself, by a few seconds, when the
-    # host pauses it: seen once here by every process, so the step is checked as
-    # "about -1 h" and counted as "at least once".)
-    for who in ("a2", "base"):
-        h = [x for x in _health(rd, who) if x.counters.get("clock.steps")]
-        assert h and h[-1].counters["clock.steps"] >= 1, who
-        step = float(re.search(r"stepped ([-+0-9.]+) s", h[-1].status["clock"]).group(1))
-        assert abs(step + 3600) < 30, (who, h[-1].status)
-        assert abs(h[-1].time - time.time()) < 600  # not an hour behind
+    # seen and reported; Health kept the timeline's stamps. (A shared VM's clock may also
+    # step by itself, by a few seconds, when the host pauses it: seen once here by every
+    # process, so the step is checked as "about -1 h" and counted as "at least once".)
+    h = _health(rd, "a2")
+    assert h[-1].counters["clock.steps"] >= 1
+    step = float(re.search(r"stepped ([-+0-9.]+) s", h[-1].status["clock"]).group(1))
+    assert abs(step + 3600) < 30, h[-1].status
+    assert abs(h[-1].time - time.time()) < 600  # not an hour behind
 
 
 def test_stale_autopilot_means_no_bearings_and_health_says_why(run):
@@ -143,7 +142,7 @@ def test_stale_autopilot_means_no_bearings_and_health_says_why(run):
     assert h[-1].counters["bearings.unused_stale_pose"] > 0
     # from the cut on: a (re)started a1 may also see a stale pose for a moment before its
     # first heartbeat (the sim still streams positions to the restarted process)
-    t_cut = _faults(s)["8:autopilot:a1:3"]["time"]
+    t_cut = _faults(s)["6:autopilot:a1:3"]["time"]
     poses = [r.data["stale"] for r in read_log(rd / "a1.mcap", ["local/a1/pose"])
              if r.log_time_ns / 1e9 >= t_cut]
     assert poses[:2] == [True, False]  # (a stalled machine may make it stale once more)
@@ -151,7 +150,7 @@ def test_stale_autopilot_means_no_bearings_and_health_says_why(run):
 
 def test_silence_of_base_and_peers_makes_the_vehicle_hold_then_resume(run):
     rd, s, _p = run
-    t_fault = _faults(s)["14:stop:a2:5"]["time"]
+    t_fault = _faults(s)["12:stop:a2:5"]["time"]
     events = [r.log_time_ns / 1e9 for r in read_log(rd / "a1.mcap", ["local/a1/lost_link"])]
     assert len(events) == 1 and 3.0 <= events[0] - t_fault <= 5.5
     # its own record of its Health (the base station was hung meanwhile)
@@ -161,22 +160,22 @@ def test_silence_of_base_and_peers_makes_the_vehicle_hold_then_resume(run):
 def test_a_killed_vehicle_simulator_comes_back_and_its_agent_uses_it_again(run):
     rd, s, _p = run
     f = _faults(s)
-    t_kill, t_stop = f["4:kill:sim-a2"]["time"], f["14:stop:a2:5"]["time"]
-    # restarted after 1 s, a cold start of ~1-3 s: fresh states from 5 s on, until a2
+    t_kill, t_stop = f["4:kill:sim-a2"]["time"], f["12:stop:a2:5"]["time"]
+    # restarted after 1 s, a cold start of ~1-3 s: fresh states from 4 s on, until a2
     # itself is stopped (its own link is stale for a moment after it resumes)
     states = [r.message for r in read_log(rd / "a2.mcap", ["pfleet/a2/state"])
-              if r.message is not None and t_kill + 5.0 < r.log_time_ns / 1e9 < t_stop]
-    assert len(states) > 10 and not any(x.stale for x in states)
+              if r.message is not None and t_kill + 4.0 < r.log_time_ns / 1e9 < t_stop]
+    assert len(states) > 8 and not any(x.stale for x in states)
 
 
 def test_a_flood_is_rejected_and_counted(run):
     rd, _s, _p = run
-    h = _health(rd, "a2")[-1]
+    h = _health(rd, "a1")[-1]
     assert sum(v for k, v in h.counters.items() if k.startswith("inbox.rejected.")) >= 30
-    assert "flood: " in (rd / "logs" / "flood-a2.log").read_text()
+    assert "flood: " in (rd / "logs" / "flood-a1.log").read_text()
 
 
 def test_tracking_is_bounded_after_all_of_it(run):
     _rd, s, _p = run
-    for row in s["rows"]:
-        assert row["estimates"] > 100 and row["rmse"] < RMSE_BOUND_M, row
+    for row in s["rows"]:  # 19 s at 10 Hz, but a2 hung for 5 s, its disk full for 3 s
+        assert row["estimates"] > 60 and row["rmse"] < RMSE_BOUND_M, row

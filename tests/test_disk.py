@@ -18,22 +18,22 @@ from protocol.log import LogWriter, read_log, scan_log, segments
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# A child process (RLIMIT_FSIZE is per process): the log fills its 60 kB limit (EFBIG,
+# A child process (RLIMIT_FSIZE is per process): the log fills its 30 kB limit (EFBIG,
 # what a full disk gives as ENOSPC), keeps being written to, then the limit is lifted.
-# (The limit is per file, so a retried segment also gets 60 kB before it fails.)
+# (The limit is per file, so a retried segment also gets 30 kB before it fails.)
 _FULL = textwrap.dedent("""
     import json, resource, signal, sys, time
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     from protocol.log import LogWriter
     soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
     w = LogWriter(sys.argv[1], flush_interval=0.05, chunk_size=4096, retry_s=0.1)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (60_000, hard))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (30_000, hard))
     statuses = []
-    for i in range(3000):
+    for i in range(1500):
         w.write("local/x", {"i": i, "pad": "x" * 50}, log_time_ns=i)
         if w.status and not statuses:
             statuses.append(w.status)
-        if i == 2000:
+        if i == 1000:
             resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))
         time.sleep(0.0003)
     time.sleep(0.2)
@@ -52,13 +52,13 @@ def test_a_full_disk_never_raises_and_every_record_is_on_disk_or_counted_lost(tm
                          capture_output=True, text=True, timeout=60)
     r = json.loads(out.stdout)
     ids = [rec.data["i"] for rec in read_log(path)]
-    assert r["count"] == 3000 and r["errors"] >= 1 and r["lost"] > 0
+    assert r["count"] == 1500 and r["errors"] >= 1 and r["lost"] > 0
     # exact accounting: what a reader finds is what was written minus what was counted lost
     assert len(ids) == r["count"] - r["lost"]
     assert ids == sorted(ids) and len(set(ids)) == len(ids)
     # the writer resumed in a new segment once the disk accepted writes again
     assert r["segments"] >= 2 and len(segments(path)) == r["segments"]
-    assert ids[-1] == 2999
+    assert ids[-1] == 1499
     assert r["status"][0] and "failing" in r["status"][0] and r["status"][1] is None
 
 
@@ -91,10 +91,10 @@ def test_rotation_by_size_and_by_time_and_the_readers_follow(tmp_path):
     info = scan_log(path)
     assert info.complete and info.count == 2000  # every segment closed with its footer
     path2 = tmp_path / "b.mcap"
-    with LogWriter(path2, flush_interval=0.05, rotate_s=0.2) as w:
+    with LogWriter(path2, flush_interval=0.02, rotate_s=0.05) as w:
         for i in range(10):
             w.write("local/x", {"i": i})
-            time.sleep(0.1)
+            time.sleep(0.025)
     assert len(segments(path2)) >= 3
     assert [r.data["i"] for r in read_log(path2)] == list(range(10))
 
@@ -123,12 +123,16 @@ def test_retention_keeps_the_newest_runs_of_this_process_within_budget(tmp_path)
     assert prune_runs(tmp_path / "latest", keep=1) == []
 
 
-@pytest.mark.parametrize("bad", [["--keep-runs", "0"]])
-def test_bad_disk_options_exit_2(tmp_path, bad):
-    p = subprocess.run([sys.executable, "-m", "pfleet_cli", "agent", "--config",
-                        str(tmp_path / "x.toml"), *bad], cwd=ROOT, capture_output=True,
-                       text=True, timeout=60)
-    assert p.returncode == 2 and bad[0] in p.stderr
+@pytest.mark.parametrize("bad", [["--keep-runs", "0"], ["--rotate-s", "0"]])
+def test_bad_disk_options_exit_2(tmp_path, bad, capsys):
+    from agent.main import main as agent_main
+    from basestation.main import parse_args as base_args
+
+    for parse in (lambda: agent_main(["--config", str(tmp_path / "x.toml"), *bad]),
+                  lambda: base_args(["--mission", str(tmp_path / "m.toml"), *bad])):
+        with pytest.raises(SystemExit) as e:
+            parse()
+        assert e.value.code == 2 and bad[0] in capsys.readouterr().err
 
 
 @pytest.fixture

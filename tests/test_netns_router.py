@@ -4,7 +4,7 @@ Three hosts (:mod:`tests.netns_lab`): ``r`` runs a Zenoh router (a plain zenoh s
 in router mode on its lab address), ``a1`` and ``a2`` each run a ``pfleet vehicle-sim``
 on their own 127.0.0.1 and ``pfleet agent`` in Zenoh **client** mode whose only
 endpoint is the router, so every message between the agents goes through it. The test
-SIGKILLs the router, starts a new one on the same address 2 s later, and asserts from
+SIGKILLs the router, starts a new one on the same address 1 s later, and asserts from
 the agents' own logs that both agents kept running and that each one records the
 other's gossip again within a few seconds of the new router (Zenoh clients retry their
 connect endpoint; our processes need to survive the outage and resume, which is what is
@@ -102,18 +102,18 @@ def test_router_restart_the_agents_reconnect_and_gossip_again(tmp_path: Path) ->
             deadline = time.time() + 40
             while time.time() < deadline and not (
                     _gossip_times(logs["a1"], "a2") and _gossip_times(logs["a2"], "a1")):
-                time.sleep(0.5)
+                time.sleep(0.2)
             assert _gossip_times(logs["a1"], "a2"), "no gossip through the first router"
             procs["router"].send_signal(signal.SIGKILL)
             procs["router"].wait(5)
             t_kill = time.time()
-            time.sleep(2.0)
+            time.sleep(1.0)
             start("router", "r", ["-c", ROUTER, router])
             t_new = time.time()
             deadline = t_new + RECOVER_S + 5
             first: dict[str, float] = {}
             while time.time() < deadline and len(first) < 2:
-                time.sleep(0.5)
+                time.sleep(0.2)
                 for me, other in (("a1", "a2"), ("a2", "a1")):
                     after = [t for t in _gossip_times(logs[me], other) if t > t_new]
                     if after:

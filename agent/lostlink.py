@@ -2,9 +2,11 @@
 
 **Lost link** (the base station and every peer silent): every process publishes Health
 at 1 Hz, so "silent" means no message from any *other* fleet process (base station,
-agents, target: health, state, gossip, commands) for ``after_s`` seconds of the
-monotonic clock. Then, once per silence, the vehicle takes the mission's
-``lost_link.action``:
+agents, target: health, state, gossip, acks, estimates) for ``after_s`` seconds of the
+process timeline (monotonic). Who was heard when is the process's
+:class:`protocol.peers.PeerTracker` (the one home of "who have I heard from", which
+also gives Health its per-peer outages); this watch only reads it. Then, once per
+silence, the vehicle takes the mission's ``lost_link.action``:
 
 * ``station_keep`` (default, as ArduPilot's GCS failsafe holds): hold where it is
   (a LOITER at its current position, run like a ``station_keep`` vehicle command);
@@ -30,6 +32,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Any
+
+from protocol.peers import PeerTracker
 
 ACTIONS = ("station_keep", "continue")
 DEFAULT_AFTER_S = 30.0
@@ -67,26 +71,35 @@ def roster_from(doc: Any) -> frozenset[str] | None:
 
 
 class LostLinkWatch:
-    """Silence detector: :meth:`heard` on every message from another process,
-    :meth:`check` every tick; it returns the action once when a silence begins."""
+    """Silence detector over ``peers`` (fed by the process with every message it takes
+    off the mesh): :meth:`check` every tick returns the action once when a silence
+    begins; :meth:`resumed` after this process was itself stopped (not a silence)."""
 
-    def __init__(self, now: float, policy: LostLinkPolicy | None = None) -> None:
+    def __init__(self, peers: PeerTracker, now: float,
+                 policy: LostLinkPolicy | None = None) -> None:
+        self.peers = peers
         self.policy = policy or LostLinkPolicy()
-        self.last_heard = now
+        self.since = now  # start, or when this process last resumed
         self.silent = False
         self.events = 0  # silences that triggered the action
 
-    def heard(self, now: float) -> None:
-        self.last_heard = now
-        self.silent = False
+    def resumed(self, now: float) -> None:
+        """This process was stopped until ``now``: count silence from here."""
+        self.since = max(self.since, now)
 
     def silence(self, now: float) -> float:
-        """Seconds since anyone was heard."""
-        return max(0.0, now - self.last_heard)
+        """Seconds since anyone (or the start / resumption) was heard."""
+        ages = [p["heard_age"] for p in self.peers.snapshot(now).values()
+                if p["heard_age"] is not None]
+        last = max(self.since, now - min(ages)) if ages else self.since
+        return max(0.0, now - last)
 
     def check(self, now: float) -> str | None:
         """The action to take now (once per silence), else None."""
-        if self.silent or self.silence(now) < self.policy.after_s:
+        if self.silence(now) < self.policy.after_s:
+            self.silent = False
+            return None
+        if self.silent:
             return None
         self.silent = True
         self.events += 1
@@ -94,8 +107,9 @@ class LostLinkWatch:
 
     def status(self, now: float) -> str | None:
         """A Health status line while silent."""
-        if not self.silent:
+        silence = self.silence(now)
+        if not self.silent or silence < self.policy.after_s:
             return None
         what = "holding position" if self.policy.action == "station_keep" else \
             "continuing the last command"
-        return f"base station and all peers silent {self.silence(now):.0f} s: {what}"
+        return f"base station and all peers silent {silence:.0f} s: {what}"

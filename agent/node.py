@@ -151,8 +151,8 @@ class AgentNode(Process):
         self._step_timer: Timer | None = None
         #: step, state and health timers (re-timed when a mission applies, :meth:`_retime`)
         self._rate_timers: tuple[Timer | None, ...] = (None, None, None)
-        self._lost = LostLinkWatch(self.clock.monotonic())
-        self._lost_tick = self.clock.monotonic()
+        self._lost = LostLinkWatch(self.peers.tracker, self.clock.time())
+        self._lost_tick = self.clock.time()
         #: vehicle ids of the mission (None until a mission arrives: everyone)
         self._roster: frozenset[str] | None = None
         self._pose_stale = False
@@ -224,7 +224,6 @@ class AgentNode(Process):
                 return
             if self._refused(item, msg, t_ns):
                 return
-        self._lost.heard(self.clock.monotonic())  # a valid message from another process
         if isinstance(msg, Health):
             return  # peers' health: liveness only (agent/lostlink.py)
         if isinstance(msg, VehicleCommand):
@@ -353,11 +352,11 @@ class AgentNode(Process):
 
     def _lost_link(self, t_ns: int) -> None:
         """Once per silence of the base station and every peer: the mission's action."""
-        mono = self.clock.monotonic()
-        if mono - self._lost_tick > 2.5:  # this process itself was stopped: not a silence
-            self._lost.heard(mono)
-        self._lost_tick = mono
-        action = self._lost.check(mono)
+        now = t_ns / 1e9  # who was heard when: self.peers (protocol/peers.py)
+        if now - self._lost_tick > 2.5:  # this process itself was stopped: not a silence
+            self._lost.resumed(now)
+        self._lost_tick = now
+        action = self._lost.check(now)
         if action is None:
             return
         self.counters.inc("lost_link.events")
@@ -464,7 +463,7 @@ class AgentNode(Process):
     # ------------------------------------------------------------------ main
     def health_status(self) -> dict[str, str]:
         out = super().health_status()
-        lost = self._lost.status(self.clock.monotonic())
+        lost = self._lost.status(self.clock.time())
         if lost:
             out["links"] = lost
         if self._pose_stale:

@@ -8,19 +8,26 @@ import pytest
 from agent.lostlink import LostLinkPolicy, LostLinkWatch, policy_from
 from agent.mission import MissionError, parse, to_document
 from protocol.clock import Clock
+from protocol.peers import PeerTracker
 from protocol.shell import RateLimiter, Timer
 from tests.test_agent_core import TARGET, _core
 from tests.test_mission import BASE
 
 
 def test_silence_triggers_the_action_once_and_hearing_rearms_it():
-    w = LostLinkWatch(0.0, LostLinkPolicy(after_s=5.0))
+    peers = PeerTracker("a1")  # who was heard when: the process's one tracker
+    w = LostLinkWatch(peers, 0.0, LostLinkPolicy(after_s=5.0))
     assert [w.check(t) for t in (1.0, 4.9)] == [None, None]
     assert w.check(5.0) == "station_keep" and w.check(6.0) is None and w.events == 1
     assert "silent 6 s" in (w.status(6.0) or "")
-    w.heard(7.0)
+    peers.heard("a1", 7.0)  # itself: not a peer
+    assert w.status(7.0) is not None
+    peers.heard("base", 7.0)
     assert w.status(7.0) is None and w.check(11.0) is None
     assert w.check(12.0) == "station_keep" and w.events == 2
+    peers.heard("a2", 13.0)
+    w.resumed(20.0)  # this process was stopped 13-20 s: its own pause is not a silence
+    assert w.check(24.0) is None and w.check(25.0) == "station_keep" and w.events == 3
 
 
 def test_policy_from_the_mission_document_and_defaults_for_bad_input():

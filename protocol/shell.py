@@ -1,8 +1,11 @@
 """The process shell of every long-running pfleet process (a MOOS app, in spirit).
 
 An agent or target (:class:`agent.node.AgentNode`), the base station
-(:class:`basestation.main.BaseStation`) and ``pfleet dropout`` are small subclasses of
-:class:`Process`; the shell owns the plumbing they used to write three times:
+(:class:`basestation.main.BaseStation`), ``pfleet dropout``
+(:class:`basestation.dropout.Dropout`) and the vehicle simulator
+(:class:`sim.vehicle_sim.server.VehicleServer`, whose mail is its MAVLink socket:
+:meth:`Process.wait`) are small subclasses of :class:`Process`; the shell owns the
+plumbing they used to write each:
 
 * **mail in**: Zenoh callbacks only decode and enqueue (:class:`protocol.inbox.Inbox`);
   each loop turn drains at most ``drain_batch`` items into :meth:`Process.on_mail`;
@@ -380,7 +383,12 @@ class Process:
             if end is not None:
                 wait = min(wait, (end - clock.mono_ns()) / 1e9)
             if wait > 0:
-                if self.inbox is not None:
-                    self.inbox.wait(wait)
-                else:
-                    self.stop.wait(wait)
+                self.wait(wait)
+
+    def wait(self, seconds: float) -> None:
+        """Sleep until mail arrives, ``stop`` is set or ``seconds`` pass (a process whose
+        mail is not an inbox, e.g. a MAVLink socket, waits on that instead)."""
+        if self.inbox is not None:
+            self.inbox.wait(seconds)
+        else:
+            self.stop.wait(seconds)

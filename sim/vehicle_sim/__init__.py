@@ -15,6 +15,7 @@ import sys
 from agent.clitools import EXIT_INTERRUPTED, deprecated_alias
 from agent.geo import LocalFrame
 from agent.mavlink.common import SigningKeyError, load_signing_key, open_connection
+from protocol.shell import stop_on_signals
 from sim.usv import Autopilot, Mode, UsvParams
 from sim.vehicle_sim.server import ServerConfig, VehicleServer
 
@@ -133,15 +134,13 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ServerConfig(vehicle_id=a.id, sysid=a.sysid, compid=a.compid,
                        time_scale=a.time_scale, tick_hz=a.tick_hz, home_lat=a.lat,
                        home_lon=a.lon)
-    server = VehicleServer(conn, autopilot, cfg)
-    signal.signal(signal.SIGTERM, lambda *_: server.stop_event.set())
+    got: list[int] = []
+    server = VehicleServer(conn, autopilot, cfg, stop_on_signals(got))
     logging.getLogger("pfleet.vehicle_sim").info(
         "%s: sysid %d on %s at %.7f, %.7f%s", a.id, a.sysid, a.mavlink, a.lat, a.lon,
         " (signed)" if key else "")
     try:
         server.run(a.duration)
-    except KeyboardInterrupt:
-        return EXIT_INTERRUPTED
     finally:
         conn.close()
-    return 0
+    return EXIT_INTERRUPTED if signal.SIGINT in got else 0

@@ -7,15 +7,15 @@ from __future__ import annotations
 import logging
 import math
 import threading
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 
 from agent.mavlink.common import (
-    Counters,
-    RateLimitedLog,
     classify_bad_data,
     mavlink,
     mavutil,
 )
+from protocol.shell import Process
 from sim.usv import Autopilot, Mode
 from sim.vehicle_sim.missions import (
     REQUEST_RETRIES,
@@ -66,44 +66,57 @@ class ServerConfig:
     home_lon: float = 0.0
 
 
-class VehicleServer:
-    """One simulated vehicle on one MAVLink connection. Call :meth:`run` (blocking)."""
+class VehicleServer(Process):
+    """One simulated vehicle on one MAVLink connection, a small subclass of the process
+    shell: mail = the MAVLink socket (drained every loop turn, waited on with
+    ``select``), one timer at ``tick_hz`` on the monotonic clock (physics, streams,
+    upload time-outs), the shell's counters and rate-limited log. :meth:`run` blocks."""
 
-    def __init__(self, conn: mavutil.mavfile, autopilot: Autopilot, cfg: ServerConfig) -> None:
+    def __init__(self, conn: mavutil.mavfile, autopilot: Autopilot, cfg: ServerConfig,
+                 stop: threading.Event | None = None) -> None:
+        super().__init__(cfg.vehicle_id, "vehicle-sim", stop, logger=log)
         self.conn = conn
         self.ap = autopilot
         self.cfg = cfg
-        self.counters = Counters()
-        self.rlog = RateLimitedLog(log, 5.0)
-        self.stop_event = threading.Event()
+        self.stop_event = self.stop
         self.intervals = dict(DEFAULT_INTERVALS)
         self._next_send: dict[int, float] = {}
         self._next_heartbeat = 0.0
         self.mission_raw: list[RawItem] = [home_item(cfg.home_lat, cfg.home_lon)]
         self.upload: Upload | None = None
         self._last_current = -1
+        self._last_tick = 0.0
 
     # ---------------------------------------------------------------- main loop
-    def run(self, duration_s: float | None = None) -> None:
-        """Serve until :attr:`stop_event` is set (or ``duration_s`` wall seconds)."""
-        start = last = now()
-        period = 1.0 / self.cfg.tick_hz
-        while not self.stop_event.is_set():
-            t = now()
-            if duration_s is not None and t - start >= duration_s:
-                break
-            self._drain()
-            for ev in self.ap.step((t - last) * self.cfg.time_scale):
-                self._on_event(ev)
-            last = t
-            self._send_streams(t)
-            self._upload_timeouts(t)
-            remaining = period - (now() - t)
-            if remaining > 0:
-                try:
-                    self.conn.select(remaining)
-                except Exception:  # noqa: BLE001 - a dead fd must not kill the loop
-                    self.stop_event.wait(remaining)
+    def run(self, duration_s: float | None = None) -> int:
+        """Serve until :attr:`stop` is set (or for ``duration_s`` seconds)."""
+        self.duration = duration_s
+        return super().run()
+
+    def on_open(self, stack: ExitStack) -> None:
+        self._last_tick = now()
+        self.every(1.0 / self.cfg.tick_hz, self._tick, "tick")
+
+    def on_poll(self) -> None:
+        self._drain()
+
+    def wait(self, seconds: float) -> None:
+        try:
+            self.conn.select(seconds)
+        except Exception:  # noqa: BLE001 - a dead fd must not kill the loop
+            self.stop.wait(seconds)
+
+    def _rlog(self, key: str, level: int, msg: str, *args: object) -> None:
+        """Log at most one line per key every 5 s (the shell's rate limiter)."""
+        self.limiter.log(log, key, level, msg, *args)
+
+    def _tick(self, _t_ns: int) -> None:
+        t = now()
+        for ev in self.ap.step((t - self._last_tick) * self.cfg.time_scale):
+            self._on_event(ev)
+        self._last_tick = t
+        self._send_streams(t)
+        self._upload_timeouts(t)
 
     def _drain(self, limit: int = 500) -> None:
         for _ in range(limit):
@@ -111,8 +124,8 @@ class VehicleServer:
                 msg = self.conn.recv_msg()
             except Exception as exc:  # noqa: BLE001 - bad input never crashes the sim
                 self.counters.inc("recv_error")
-                self.rlog.log("recv_error", logging.WARNING, "%s: receive error: %s",
-                              self.cfg.vehicle_id, exc)
+                self._rlog("recv_error", logging.WARNING, "%s: receive error: %s",
+                                 self.cfg.vehicle_id, exc)
                 return
             if msg is None:
                 return
@@ -120,9 +133,9 @@ class VehicleServer:
                 self.handle(msg)
             except Exception as exc:  # noqa: BLE001
                 self.counters.inc("handler_error")
-                self.rlog.log("handler_error", logging.WARNING,
-                              "%s: could not handle %s: %s", self.cfg.vehicle_id,
-                              msg.get_type(), exc)
+                self._rlog("handler_error", logging.WARNING,
+                                 "%s: could not handle %s: %s", self.cfg.vehicle_id,
+                                 msg.get_type(), exc)
 
     # ---------------------------------------------------------------- incoming
     def handle(self, msg) -> None:
@@ -131,7 +144,7 @@ class VehicleServer:
         if mtype == "BAD_DATA":
             kind = classify_bad_data(str(getattr(msg, "reason", "")))
             self.counters.inc(kind)
-            self.rlog.log(kind, logging.WARNING, "%s: dropped bad input (%s): %s",
+            self._rlog(kind, logging.WARNING, "%s: dropped bad input (%s): %s",
                           self.cfg.vehicle_id, kind, getattr(msg, "reason", ""))
             return
         if mtype.startswith("UNKNOWN"):
@@ -165,7 +178,7 @@ class VehicleServer:
         result = self._execute(cmd, p, xy)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             self.counters.inc("command_refused")
-            self.rlog.log(f"refused{cmd}", logging.INFO, "%s: command %s -> %s",
+            self._rlog(f"refused{cmd}", logging.INFO, "%s: command %s -> %s",
                           self.cfg.vehicle_id, _enum("MAV_CMD", cmd), _enum("MAV_RESULT", result))
         src, src_comp = self._peer(msg)
         self.conn.mav.command_ack_send(cmd, result, 0, 0, src, src_comp)
@@ -313,7 +326,7 @@ class VehicleServer:
             return
         up.retries += 1
         if up.retries > REQUEST_RETRIES:
-            self.rlog.log("upload_timeout", logging.WARNING,
+            self._rlog("upload_timeout", logging.WARNING,
                           "%s: mission upload abandoned at item %d/%d", self.cfg.vehicle_id,
                           len(up.items), up.count)
             self.counters.inc("upload_timeout")
@@ -334,7 +347,7 @@ class VehicleServer:
         if result != mavlink.MAV_MISSION_ACCEPTED:
             self.upload = None
             self.counters.inc("mission_rejected")
-            self.rlog.log("mission_rejected", logging.INFO, "%s: mission item %d rejected: %s",
+            self._rlog("mission_rejected", logging.INFO, "%s: mission item %d rejected: %s",
                           self.cfg.vehicle_id, msg.seq, _enum("MAV_MISSION_RESULT", result))
             self.conn.mav.mission_ack_send(*up.peer, result)
             return

@@ -32,8 +32,8 @@ The run's ``summary.json`` gets ``faults``: one row per fault with ``recovery_s`
   (since its last start) that ``base.mcap`` lacks (an upper bound: one still in flight
   counts too). A SIGSTOP and a clean SIGTERM lose nothing by design;
 * kill / stop of a vehicle simulator ``sim-V``: recovery = from the kill (the SIGCONT)
-  to V's first fresh state after its autopilot link went stale (None if it never did:
-  the simulator was back within ``mavlink.stale_after_s``);
+  to V's first fresh state after its autopilot link went stale (None if it did not go
+  stale within 3 s: the simulator was back within ``mavlink.stale_after_s``);
 * autopilot: recovery = from the link's return to V's first fresh (non-stale) state;
 * clock: recovery = the longest gap in P's publications in the 3 s after the step,
   minus one nominal period (0 = it never missed a beat); flood: the same over the
@@ -317,8 +317,10 @@ def assess(rows: list[dict[str, Any]], run_dir: Path, prefix: str,
     return out
 
 
-def _link_back(path: Path, key: str, t_ns: int) -> float | None:
-    """Seconds from ``t_ns`` to the vehicle's first fresh state after a stale one."""
+def _link_back(path: Path, key: str, t_ns: int, onset_s: float = 3.0) -> float | None:
+    """Seconds from ``t_ns`` to the vehicle's first fresh state after the stale spell the
+    fault caused: one that began within ``onset_s`` (the vehicle link's 2 s staleness
+    + a state period); None if none did (the link never went stale)."""
     from protocol.log import read_log
 
     if not path.exists():
@@ -328,6 +330,8 @@ def _link_back(path: Path, key: str, t_ns: int) -> float | None:
         if x.message is None or x.log_time_ns <= t_ns:
             continue
         if x.message.stale:
+            if not stale_seen and x.log_time_ns - t_ns > onset_s * 1e9:
+                return None  # a later stale spell has another cause
             stale_seen = True
         elif stale_seen:
             return round((x.log_time_ns - t_ns) / 1e9, 3)

@@ -277,13 +277,17 @@ class BaseStation(Process):
                 self.note(f"{v.id} heard again")
 
     def publish_health(self, t_ns: int) -> None:
-        """The base station's Health: the shell's counters, real outages, why degraded."""
+        """The base station's Health: the shell's counters, real outages, why degraded; also
+        into its own monitor (a session does not hear its own puts), so its views show
+        its own log and clock trouble like any process's."""
         peer_counters, peers = self.peers.health(t_ns)
         insecure = bool(self.security and self.security.insecure)
         msg = Health(process="base", role="base", time=t_ns / 1e9,
                      counters={**self.health_counters(), **peer_counters},
                      peers=peers, insecure=insecure, status=self.health_status())
-        self.publish(self.keys.health("base"), msg, t_ns)
+        key = self.keys.health("base")
+        self.publish(key, msg, t_ns)
+        self.monitor.health["base"] = (t_ns / 1e9, msg)  # its own row in its views
 
     def frame(self, now: float) -> str:
         """The current live-view frame."""

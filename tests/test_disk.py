@@ -198,3 +198,32 @@ def test_an_agent_started_on_a_full_disk_runs_without_a_log_and_says_so(tmp_path
             p.kill()
             p.wait()
     assert p.returncode == 0 and "running without a log" in err
+
+
+@pytest.mark.integration
+def test_the_base_station_on_an_unwritable_run_dir_runs_without_a_log_and_says_so(caplog):
+    """In-process, on a real Zenoh session: its Health (published, and shown in its own
+    views) says why there is no log; it stops cleanly."""
+    import socket
+
+    from basestation.main import BaseStation
+    from basestation.mission import load
+    from protocol import Health, Keys
+    from protocol.inbox import Inbox
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    m = load(ROOT / "sim" / "missions" / "mission1.toml")
+    base = BaseStation(m, Keys(m.prefix), Inbox(keep_rejected=True), duration=1.5,
+                       zenoh={"mode": "peer", "listen": [f"tcp/127.0.0.1:{port}"],
+                              "multicast_scouting": False},
+                       run_dir=Path("/proc/pfleet-no-such-dir/run"))
+    assert base.run() == 0
+    assert base.log is None and base.counters.get("log.disabled") == 1
+    assert "running without a log" in base.health_status()["log"]
+    _t, own = base.monitor.health["base"]  # what it published, and its views show
+    assert isinstance(own, Health) and "running without a log" in own.status["log"]
+    assert own.counters["log.disabled"] == 1
+    assert "running without a log" in caplog.text
+    assert "!! base log: running without a log" in base.frame(own.time)  # its live view

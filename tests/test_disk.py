@@ -215,7 +215,7 @@ def test_the_base_station_on_an_unwritable_run_dir_runs_without_a_log_and_says_s
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     m = load(ROOT / "sim" / "missions" / "mission1.toml")
-    base = BaseStation(m, Keys(m.prefix), Inbox(keep_rejected=True), duration=1.5,
+    base = BaseStation(m, Keys(m.prefix), Inbox(keep_rejected=True), duration=0.5,
                        zenoh={"mode": "peer", "listen": [f"tcp/127.0.0.1:{port}"],
                               "multicast_scouting": False},
                        run_dir=Path("/proc/pfleet-no-such-dir/run"))

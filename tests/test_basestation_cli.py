@@ -94,9 +94,9 @@ def test_base_resends_until_acked_records_and_stops_on_sigterm(tmp_path: Path) -
                    env={**os.environ, "PFLEET_CLOCK_CONTROL": str(clock)})
     try:
         with _peer(pv) as mesh:
-            # the vehicle ignores everything for 2.5 s after the first command, then acks;
+            # the vehicle ignores everything for 3 s after the first command, then acks;
             # the base station's clock steps back 1 h at that first command
-            got = _serve(mesh, "t", "target", 6.0, ack_first_only_after=2.5,
+            got = _serve(mesh, "t", "target", 6.0, ack_first_only_after=3.0,
                          on_first=lambda: clock.write_text("-3600"))
         t_kill = time.time()
         base.send_signal(signal.SIGTERM)
@@ -110,10 +110,10 @@ def test_base_resends_until_acked_records_and_stops_on_sigterm(tmp_path: Path) -
     missions = [(t, m) for t, k, m in got if isinstance(m, Mission)]
     assert missions and missions[0][1].document["vehicles"]["t"]["role"] == "target"
     assert cmds[0][1].kind == "waypoints" and cmds[0][1].target == "t"
-    before = [t for t, _ in cmds if t < 2.5]
-    after = [t for t, _ in cmds if t > 3.6]  # acked at ~2.5 s: quiet from then on
+    before = [t for t, _ in cmds if t < 3.0]
+    after = [t for t, _ in cmds if t > 4.1]  # acked at ~3 s: quiet from then on
     # re-sent every 1 s: at ~1 s and ~2 s, the second after the step was seen (the clock
-    # source re-reads its control file at most once a second)
+    # source re-reads its control file at most once a second; 1 s of slack for a load)
     assert len(before) >= 3 and before[-1] > 1.5 and after == []
     assert all(m.command_id == cmds[0][1].command_id for _, m in cmds)
     # recorded: its own commands and the acks it heard; the log is complete

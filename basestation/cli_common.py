@@ -11,6 +11,21 @@ from pathlib import Path
 from typing import Any
 
 
+class MeshOpenError(Exception):
+    """The Zenoh session could not be opened (a configuration error: exit 2)."""
+
+
+def open_fleet_mesh(process: Any, stack: Any, security: Any, spec: dict[str, Any],
+                    keys: Any) -> Any:
+    """``process.open_mesh`` (protocol.shell) with ``security``'s config for ``spec``;
+    any failure (a bad config, zenoh's own errors) as :class:`MeshOpenError`."""
+    try:
+        conf = spec if security is None else security.zenoh_config(spec)
+        return process.open_mesh(stack, conf, keys)
+    except Exception as e:  # MeshConfigError, or zenoh's own error types
+        raise MeshOpenError(f"cannot open the Zenoh session: {e}") from e
+
+
 def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     """``--listen/--connect/--mode/--multicast-scouting/--zenoh-config/--prefix``."""
     g = p.add_argument_group("zenoh")

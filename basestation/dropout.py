@@ -17,7 +17,8 @@ timeline for time stamps and the remaining duration, clean shutdown (Ctrl-C stil
 reports who acknowledged and closes the log).
 
 Exit status: 0 when every receiver acknowledged, 1 when some did not (they are
-named), 2 on bad arguments, 130 after Ctrl-C.
+named), 2 on bad arguments (a Zenoh session that cannot be opened included), 130
+after Ctrl-C.
 """
 
 from __future__ import annotations
@@ -34,10 +35,12 @@ from typing import Any
 from agent.clitools import EXIT_INTERRUPTED, add_log_level, deprecated_alias, setup_logging
 from agent.mission import MissionError, parse_links
 from basestation.cli_common import (
+    MeshOpenError,
     add_security_args,
     add_zenoh_args,
     fleet_info,
     fleet_security,
+    open_fleet_mesh,
     use_fleet_info,
     zenoh_spec,
 )
@@ -140,7 +143,7 @@ class Dropout(Process):
         if self.run_dir is not None:
             self.open_log(stack, self.run_dir / f"{self.tag}.mcap",
                           {"process": "dropout", "spec": json.dumps(self.spec)})
-        self.open_mesh(stack, self.security.zenoh_config(self.zenoh), self.keys)
+        open_fleet_mesh(self, stack, self.security, self.zenoh, self.keys)
         self.mesh.subscribe(self.keys.ack(), self.inbox)
         agents = self.ids or self._agents_alive()
         self.targets = receivers(self.spec["links"], agents)
@@ -219,7 +222,11 @@ def run(args: argparse.Namespace) -> int:
     tool = Dropout(spec, "clear" if args.clear else "apply", keys, security, zenoh_spec(args),
                    [a for a in (args.ids or "").split(",") if a], args.timeout,
                    Path(args.run_dir) if args.run_dir else None, stop=stop_on_signals(got))
-    tool.run()
+    try:
+        tool.run()
+    except MeshOpenError as e:
+        print(f"pfleet dropout: {e}", file=sys.stderr)
+        return 2
     if not tool.targets:
         print("pfleet dropout: no receiving agent found (is the fleet running? "
               "try --connect / --run-dir / --ids)", file=sys.stderr)

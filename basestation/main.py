@@ -46,9 +46,11 @@ from agent.clitools import EXIT_INTERRUPTED
 from agent.layout import with_agents
 from agent.mission import MissionError, load
 from basestation.cli_common import (
+    MeshOpenError,
     add_security_args,
     add_zenoh_args,
     fleet_security,
+    open_fleet_mesh,
     zenoh_spec,
 )
 from basestation.monitor import Monitor
@@ -109,10 +111,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = p.parse_args(argv)
     check_disk_args(p, args)
     return args
-
-
-class MeshOpenError(Exception):
-    """The Zenoh session could not be opened (a configuration error: exit 2)."""
 
 
 class BaseStation(Process):
@@ -315,12 +313,7 @@ class BaseStation(Process):
     def on_open(self, stack: ExitStack) -> None:
         if self.web is not None:
             stack.callback(self.web.close)
-        try:
-            conf = self.zenoh if self.security is None else self.security.zenoh_config(
-                self.zenoh)
-            self.open_mesh(stack, conf, self.keys)
-        except Exception as e:  # MeshConfigError, or zenoh's own error types
-            raise MeshOpenError(f"cannot open the Zenoh session: {e}") from e
+        open_fleet_mesh(self, stack, self.security, self.zenoh or {}, self.keys)
         assert self.run_dir is not None
         m, t0 = self.mission, self.tracker.t0
         meta = {"process": "base", "role": "base", "mission": m.name, "t0": repr(t0),

@@ -10,6 +10,8 @@ what it hears live to Foxglove (its WebSocket protocol, the schemas of
 ``pfleet log export --foxglove``: :mod:`basestation.foxglove_export`). The map's grid
 and search area come from ``--mission`` (or ``RUN_DIR/mission.toml`` with
 ``--run-dir``); without a mission file the page shows what it hears, without the grid.
+Like every long-running pfleet process it is a small subclass of the process shell
+(:class:`protocol.shell.Process`).
 """
 
 from __future__ import annotations
@@ -18,15 +20,18 @@ import argparse
 import logging
 import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
 from agent.clitools import add_log_level, setup_logging
 from basestation.cli_common import (
+    MeshOpenError,
     add_security_args,
     add_zenoh_args,
     fleet_info,
     fleet_security,
+    open_fleet_mesh,
     use_fleet_info,
     zenoh_spec,
 )
@@ -35,7 +40,8 @@ from basestation.monitor import Monitor
 from basestation.web.hook import WebHook, add_web_args
 from basestation.web.picture import Frame
 from protocol import CommandAck, Keys, LinkCommand
-from protocol.shell import stop_on_signals
+from protocol.inbox import Inbox
+from protocol.shell import Process, stop_on_signals
 
 #: default address: next to a base station's 8765 on the same host
 DEFAULT_VIEW_WEB = "127.0.0.1:8766"
@@ -62,15 +68,33 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-class Viewer:
-    """The loop state of ``pfleet view`` (pure apart from the clock passed in)."""
+class Viewer(Process):
+    """``pfleet view``, a small subclass of the process shell: mail in (everything heard),
+    one timer (a web snapshot when due), the process timeline for every ``now``."""
 
     def __init__(self, mission: Any | None, keys: Keys, web: WebHook | None,
-                 foxglove: Any | None = None) -> None:
+                 foxglove: Any | None = None, *, security: Any = None,
+                 zenoh: dict[str, Any] | None = None, **shell: Any) -> None:
+        super().__init__("view", "observer", inbox=Inbox(),
+                         logger=logging.getLogger("pfleet.view"), **shell)
         self.mission, self.keys, self.web, self.foxglove = mission, keys, web, foxglove
+        self.security, self.zenoh = security, zenoh
         self.monitor = Monitor(target=mission.target.id if mission else None)
         self.windows: dict[str, tuple[float, float, dict[str, Any], str]] = {}
         self.events: list[str] = []
+
+    def on_open(self, stack: ExitStack) -> None:
+        open_fleet_mesh(self, stack, self.security, self.zenoh or {}, self.keys)
+        self.mesh.subscribe(self.keys.everything(), self.inbox)
+        self.every(0.05, self._publish, "web")
+
+    def on_mail(self, item: Any) -> None:
+        self.handle(item, self.clock.time())
+
+    def _publish(self, t_ns: int) -> None:
+        now = t_ns / 1e9
+        if self.web is not None and self.web.due(now):
+            self.web.publish(self.monitor, now, self.frame(now))
 
     def handle(self, item: Any, now: float) -> None:
         """One inbox item (liveliness events and rejected payloads are ignored)."""
@@ -103,7 +127,8 @@ class Viewer:
                       + (f": {msg.detail}" if not msg.ok else ""))
 
     def note(self, text: str) -> None:
-        self.events.append(f"{time.strftime('%H:%M:%S')} {text}")
+        stamp = time.strftime("%H:%M:%S", time.localtime(self.clock.time()))
+        self.events.append(f"{stamp} {text}")
         del self.events[:-50]
 
     def frame(self, now: float) -> Frame:
@@ -117,9 +142,6 @@ class Viewer:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until stopped; returns the exit code."""
-    from protocol.inbox import Inbox
-    from protocol.mesh import Mesh
-
     setup_logging(args.log_level)
     mission = None
     path = args.mission or (str(Path(args.run_dir) / "mission.toml") if args.run_dir else None)
@@ -166,23 +188,11 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     try:
-        try:
-            mesh_cm = Mesh(security.zenoh_config(zenoh_spec(args)), keys)
-        except Exception as e:  # zenoh raises its own error types
-            print(f"pfleet view: cannot open the Zenoh session: {e}", file=sys.stderr)
-            return 2
-        with mesh_cm as mesh:
-            inbox = Inbox()
-            mesh.subscribe(keys.everything(), inbox)
-            viewer = Viewer(mission, keys, web, fox)
-            deadline = None if args.duration is None else time.time() + args.duration
-            while not stop.is_set() and (deadline is None or time.time() < deadline):
-                for item in inbox.drain(2000):
-                    viewer.handle(item, time.time())
-                now = time.time()
-                if web is not None and web.due(now):
-                    web.publish(viewer.monitor, now, viewer.frame(now))
-                inbox.wait(0.05)
+        Viewer(mission, keys, web, fox, security=security, zenoh=zenoh_spec(args),
+               stop=stop, duration=args.duration).run()
+    except MeshOpenError as e:
+        print(f"pfleet view: {e}", file=sys.stderr)
+        return 2
     finally:
         if web is not None:
             web.close()

@@ -2,7 +2,8 @@
 
 An agent or target (:class:`agent.node.AgentNode`), the base station
 (:class:`basestation.main.BaseStation`), ``pfleet dropout``
-(:class:`basestation.dropout.Dropout`) and the vehicle simulator
+(:class:`basestation.dropout.Dropout`), ``pfleet view``
+(:class:`basestation.viewer.Viewer`) and the vehicle simulator
 (:class:`sim.vehicle_sim.server.VehicleServer`, whose mail is its MAVLink socket:
 :meth:`Process.wait`) are small subclasses of :class:`Process`; the shell owns the
 plumbing they used to write each:

@@ -122,10 +122,15 @@ def test_equals_the_centralised_filter_when_nothing_is_lost():
     """Two agents exchanging vs one filter given both agents' bearings at their steps:
     the same posterior up to Monte-Carlo noise. With M = 2000 the mean of a cloud of
     ~0.5 m std has ~0.02 m sampling noise; resampling adds a random-walk of the cloud
-    that is larger (~0.2 m seen), so 0.6 m on the means and 35 % on the traces."""
+    that is larger (~0.2 m seen), so 0.6 m on the means. The centralised filter is a
+    pf-fused that exchanges nothing (the same motion model). With its nearly-constant-
+    velocity model the cloud's spread carries more Monte-Carlo noise than with eq. (2)'s
+    random walk: trace(cov) of the centralised filter over 8 seeds 0.59-1.05 m^2 (19 %
+    std, against 4 % for the random walk), so the ratio of two independent draws has
+    ~27 % std and the traces are compared within 60 %."""
     rng = np.random.default_rng(3)
     fs = _pair(3)
-    cent = make_estimator("pf", {"sigma_deg": 1.5}, AREA, np.random.default_rng(99))
+    cent = make_estimator("pf-fused", {"sigma_deg": 1.5}, AREA, np.random.default_rng(99))
     target = _static
     inbox = []
     for k in range(151):
@@ -153,7 +158,7 @@ def test_equals_the_centralised_filter_when_nothing_is_lost():
     for f in fs:
         e = f.estimate()
         assert np.linalg.norm(e.mean - c.mean) < 0.6
-        assert abs(np.trace(e.cov) / np.trace(c.cov) - 1) < 0.35
+        assert abs(np.trace(e.cov) / np.trace(c.cov) - 1) < 0.6
         assert np.linalg.norm(e.mean - target(0)) < 1.5
 
 

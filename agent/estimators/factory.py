@@ -26,6 +26,10 @@ all kinds
 ``history_s``      20.0               s of bearings resent and of snapshots kept for replay
 ``bearings_per_msg`` None             bearings per message; None -> (8 M_j - 72) // 24
                                       (30 for M_j = 100: no more bytes than pf's message)
+``motion``         "cv"               "cv" nearly-constant velocity (damped) or "random_walk"
+                                      (eq. (2), r_max); docs/estimators.md, "pf-fused motion"
+``accel_sigma``    2.0                white-noise acceleration std (m/s^2) of "cv"
+``velocity_tau``   5.0                velocity damping time (s) of "cv"; 0 = undamped
 "bayes" only
 ``fusion``         "product"          "product" (paper) or "channel" (divides out common info)
 ``diffusion``      None               per-step diffusion coefficient a; None -> r_max^2/(54 s^2)
@@ -56,19 +60,20 @@ PF_DEFAULTS: dict[str, Any] = {"M": 2000, "M_j": 100, "resampling": "multinomial
 SPREAD_DEFAULTS: dict[str, Any] = {
     "spread_f": "exp", "spread_lambda0": 50.0, "spread_ends": "pad", "spread_pad": None,
 }
-FUSED_DEFAULTS: dict[str, Any] = {"history_s": 20.0, "bearings_per_msg": None}
+FUSED_DEFAULTS: dict[str, Any] = {"history_s": 20.0, "bearings_per_msg": None,
+                                  "motion": "cv", "accel_sigma": 2.0, "velocity_tau": 5.0}
 BAYES_DEFAULTS: dict[str, Any] = {
     "fusion": "product", "diffusion": None, "sparsify_rel": 1e-6, "floor": 1e-300,
 }
 
 _CHOICES = {
     "resampling": RESAMPLING_METHODS, "spread_f": SPREAD_FUNCTIONS, "spread_ends": SPREAD_ENDS,
-    "fusion": FUSIONS,
+    "fusion": FUSIONS, "motion": ("random_walk", "cv"),
 }
 _INTS = {"M", "M_j", "bearings_per_msg"}
 _POSITIVE = {"sigma_deg", "v_max", "dt", "r_max_factor", "r_max", "tile_side", "M", "M_j",
-             "spread_lambda0", "floor", "history_s", "bearings_per_msg"}
-_NONNEGATIVE = {"spread_pad", "diffusion", "sparsify_rel"}
+             "spread_lambda0", "floor", "history_s", "bearings_per_msg", "accel_sigma"}
+_NONNEGATIVE = {"spread_pad", "diffusion", "sparsify_rel", "velocity_tau"}
 
 
 class EstimatorConfigError(ValueError):
@@ -160,7 +165,9 @@ def make_estimator(
         return FusedParticleFilter(
             area, rng, M=int(p["M"]), sigma=sigma, r_max=p["r_max"], dt=p["dt"],
             resampling=p["resampling"], tile_side=p["tile_side"], history_s=p["history_s"],
-            bearings_per_msg=int(p["bearings_per_msg"]),
+            bearings_per_msg=int(p["bearings_per_msg"]), motion=p["motion"],
+            accel_sigma=p["accel_sigma"], v_max=p["v_max"],
+            velocity_tau=p["velocity_tau"],
         )
     extra = {k: p[k] for k in SPREAD_DEFAULTS} if kind == "pf-spread" else {}
     return ParticleFilter(

@@ -52,7 +52,7 @@ import numpy as np
 from ._validate import _as_float_array, as_point
 from .api import Area, BearingBatch, Estimate, EstimatorInputError
 from .likelihood import bearing_log_likelihood, normalise_log_weights
-from .motion import random_walk
+from .motion import constant_velocity, random_walk
 from .pf import check_sender, measurement_inputs
 from .resample import resample
 from .tiled import tiled_mean
@@ -120,6 +120,10 @@ class FusedParticleFilter:
         tile_side: float = 1.0,
         history_s: float = 20.0,
         bearings_per_msg: int = 30,
+        motion: str = "cv",
+        accel_sigma: float = 2.0,
+        v_max: float = 2.0,
+        velocity_tau: float = 5.0,
     ) -> None:
         self.area, self.rng = area, rng
         self.M, self.sigma, self.r_max, self.dt = int(M), float(sigma), float(r_max), float(dt)
@@ -131,9 +135,17 @@ class FusedParticleFilter:
         self._plausible = (np.array([area.xmin - margin, area.ymin - margin]),
                            np.array([area.xmax + margin, area.ymax + margin]))
         lo, hi = np.array([area.xmin, area.ymin]), np.array([area.xmax, area.ymax])
-        self._p = (lo + (hi - lo) * rng.random((self.M, 2))).astype(np.float32)
+        self.motion, self.accel_sigma = motion, float(accel_sigma)
+        self.v_max = float(v_max)
+        self._damping = float(np.exp(-dt / velocity_tau)) if velocity_tau > 0 else 1.0
+        pos = lo + (hi - lo) * rng.random((self.M, 2))
+        if motion == "cv":  # velocities uniform over the disc |v| <= v_max
+            rv = self.v_max * np.sqrt(rng.random(self.M))
+            bv = rng.uniform(-np.pi, np.pi, self.M)
+            pos = np.column_stack([pos, rv * np.cos(bv), rv * np.sin(bv)])
+        self._p = pos.astype(np.float32)
         self._k = 0  # steps (predict calls) so far: the filter's only clock
-        self._snaps = np.empty((self.history, self.M, 2), dtype=np.float32)  # end of step k
+        self._snaps = np.empty((self.history, *self._p.shape), dtype=np.float32)  # end of step k
         self._applied: dict[int, list[tuple[float, float, float, float]]] = {}  # k -> bearings
         self._own: list[tuple[int, int, float, float, float, float]] = []  # seq, k, x, y, th, s
         self._next_seq = 0
@@ -150,10 +162,17 @@ class FusedParticleFilter:
         """Joint likelihood of the bearings ``obs`` [(x, y, theta, sigma)], resample M."""
         ll = np.zeros(p.shape[0])
         for x, y, th, s in obs:  # a few bearings per step; each term vectorised
-            ll += bearing_log_likelihood(p, np.array([x, y]), th, s)
+            ll += bearing_log_likelihood(p[:, :2], np.array([x, y]), th, s)
         w, underflow = normalise_log_weights(ll)
         self.underflow_recoveries += int(underflow)
         return resample(p, w, self.M, self.rng, self.resampling)
+
+    def _move(self, p: np.ndarray) -> None:
+        """One prediction step, in place."""
+        if self.motion == "cv":
+            constant_velocity(p, self.dt, self.accel_sigma, self.v_max, self.rng, self._damping)
+        else:
+            random_walk(p, self.r_max, self.rng)
 
     def _prune(self) -> None:
         old = self._k - self.history
@@ -172,7 +191,7 @@ class FusedParticleFilter:
         h = self.history
         p = self._snaps[(k0 - 1) % h].copy()
         for k in range(k0, self._k + 1):  # a recursion over time steps, not particles
-            random_walk(p, self.r_max, self.rng)
+            self._move(p)
             obs = self._applied.get(k)
             if obs:
                 p = self._weigh(p, obs)
@@ -187,7 +206,7 @@ class FusedParticleFilter:
         as_point(agent_pos, "agent_pos")
         self._snaps[self._k % self.history] = self._p
         self._k += 1
-        random_walk(self._p, self.r_max, self.rng)
+        self._move(self._p)
         if self._k % 10 == 0:
             self._prune()
 
@@ -308,7 +327,7 @@ class FusedParticleFilter:
         self._dropout = bool(active)
 
     def estimate(self) -> Estimate:
-        p = self._p.astype(np.float64)
+        p = self._p[:, :2].astype(np.float64)
         mean = p.mean(axis=0)
         d = p - mean
         return Estimate(mean=mean, cov=(d.T @ d) / p.shape[0],
@@ -318,5 +337,5 @@ class FusedParticleFilter:
     # -- extras -----------------------------------------------------------------------
     @property
     def particles(self) -> np.ndarray:
-        """A copy of the current particle set (M, 2) float32."""
-        return self._p.copy()
+        """A copy of the current particle positions (M, 2) float32."""
+        return self._p[:, :2].copy()

@@ -37,3 +37,25 @@ def random_walk(particles: np.ndarray, r_max: float, rng: np.random.Generator) -
     beta -= dt(np.pi)
     particles[:, 0] += r * np.cos(beta)
     particles[:, 1] += r * np.sin(beta)
+
+
+def constant_velocity(states: np.ndarray, dt: float, accel_sigma: float, v_max: float,
+                      rng: np.random.Generator, damping: float = 1.0) -> None:
+    """Nearly-constant-velocity step, in place, on an (M, 4) ``east, north, v_e, v_n``
+    float array (not the paper's model; ``pf-fused`` only, docs/estimators.md).
+
+    White-noise acceleration ``a ~ N(0, accel_sigma^2 I)`` held over the step:
+    ``x <- x + v dt + a dt^2 / 2``, ``v <- v + a dt``, then each speed above ``v_max``
+    is scaled back to ``v_max`` (the mission's top speed bounds the target).
+    """
+    ft = states.dtype.type
+    a = rng.standard_normal((states.shape[0], 2), dtype=states.dtype)
+    a *= ft(accel_sigma)
+    states[:, :2] += states[:, 2:] * ft(dt) + a * ft(0.5 * dt * dt)
+    if damping != 1.0:
+        states[:, 2:] *= ft(damping)
+    states[:, 2:] += a * ft(dt)
+    speed = np.hypot(states[:, 2], states[:, 3])
+    fast = speed > v_max
+    if fast.any():
+        states[fast, 2:] *= (ft(v_max) / speed[fast])[:, None]

@@ -64,8 +64,9 @@ def test_sensors_off_exchanging_for_minutes_never_shrinks_the_covariance():
     either agent more certain. pf-fused only exchanges bearings, and every resend of an
     old bearing is a duplicate, so the clouds only diffuse: every 10 s the trace must
     grow by at least half of what eq. (2) adds (100 x 0.213 m^2; the rest is slack for
-    the resampling noise of M = 500 particles, a few %). The Bayes grid's product
-    fails this (next test), so the test can fail."""
+    the resampling noise of M = 500 particles, a few %; pf-fused's damped
+    constant-velocity model spreads faster than that once its velocities have spread).
+    The Bayes grid's product fails this (next test), so the test can fail."""
     rng = np.random.default_rng(1)
     fs = _pair(M=500)
     _run(fs, 100, _static, rng)  # 10 s with sensors: converged

@@ -13,10 +13,16 @@ nothing lost the filter is the centralised one (all agents' bearings in one filt
 Equations (step ``k``, ``dt`` s per step, bearings ``z = (a, theta, sigma)`` taken at
 agent position ``a``):
 
-* prediction, eqs. (1)-(2) of the paper: ``p <- p + r [cos beta, sin beta]``,
+* prediction (``motion = "cv"``, the default; not the paper's): each particle is a
+  position and a velocity ``(x, v)``; ``a ~ N(0, accel_sigma^2 I)``,
+  ``x <- x + v dt + a dt^2 / 2``, ``v <- exp(-dt / velocity_tau) v + a dt``, speeds
+  above ``v_max`` scaled back to it (:func:`~agent.estimators.motion.constant_velocity`;
+  docs/estimators.md, "pf-fused motion": eq. (2)'s random walk forgets within half a
+  second, so the error jitters and seldom stays 1 s inside the paper's recovery band).
+  ``motion = "random_walk"``: eqs. (1)-(2), ``p <- p + r [cos beta, sin beta]``,
   ``r ~ U[0, r_max]``, ``beta ~ U[-pi, pi]``;
 * measurement: all bearings ``Z_k`` of step ``k`` (own and received) weight the cloud
-  together, ``w_m ∝ prod_{z in Z_k} N(theta; atan2(p_m - a), sigma^2)``, then resample M;
+  together, ``w_m ∝ prod_{z in Z_k} N(theta; atan2(x_m - a), sigma^2)``, then resample M;
 * consensus, out-of-sequence measurements by reprocessing: a received bearing of step
   ``k_b < k`` (``k_b = k - 1 - round(age / dt)``, the message's one-step transit included)
   rewinds the cloud to its snapshot at the end of step ``k_b - 1`` and replays steps
@@ -202,7 +208,7 @@ class FusedParticleFilter:
 
     # -- contract -------------------------------------------------------------------
     def predict(self, agent_pos: np.ndarray) -> None:
-        """Eqs. (1)-(2) (no spreading); the state at the end of the step is kept."""
+        """One motion step (no spreading); the state at the end of the step is kept."""
         as_point(agent_pos, "agent_pos")
         self._snaps[self._k % self.history] = self._p
         self._k += 1

@@ -52,8 +52,9 @@ def _pooled(runs, kind, what):
 
 
 def test_more_accurate_than_pf_and_consistent(runs):
-    """Measured (seeds 0-3 of this run): RMSE 0.84-0.91 m against 1.04-1.10 for pf;
-    NEES mean 1.31-1.45. The goal band for the NEES mean is [1, 3.5]."""
+    """Measured (seeds 0-3 of this run, pf-fused's constant-velocity model): RMSE
+    0.73-0.84 m against 1.04-1.10 for pf; NEES mean 1.43-1.82. The goal band for the
+    NEES mean is [1, 3.5]."""
     _, t, truth, bound = runs
     rmse = {k: m.rmse(np.concatenate([e for e, _, _ in _pooled(runs, k, "base")]))
             for k in ("pf", "pf-fused")}
@@ -62,7 +63,7 @@ def test_more_accurate_than_pf_and_consistent(runs):
     nees = np.concatenate([m.nees(x, truth[w], c) for _, c, x in _pooled(runs, "pf-fused",
                                                                         "base")])
     assert 1.0 <= np.mean(nees) <= 3.5
-    # efficiency: RMSE / sqrt(trace PCRLB) at most 1.3 on mission 1 (measured 0.9)
+    # efficiency: RMSE / sqrt(trace PCRLB) at most 1.3 on mission 1 (measured 0.75-0.86)
     err = np.concatenate([e for e, _, _ in _pooled(runs, "pf-fused", "base")])
     assert m.pcrlb_ratio(err, np.concatenate([bound[w]] * 2)) <= 1.3
 
@@ -72,7 +73,7 @@ def test_back_at_once_after_a_dropout_unlike_pf(runs):
     (the neighbour's newest bearings arrive in the first message and intersect its own
     line of bearing), while pf's linear pool is still diluting its range error: mean
     error over [end + 0.5, end + 1.5] s within 1.5x baseline for pf-fused, above that for
-    pf (mean over the 4 events, measured on seeds 0-3 and 5: 0.60-1.18x for pf-fused,
+    pf (mean over the 4 events, measured on seeds 0-3 and 5: 0.80-1.11x for pf-fused,
     4.8-7.0x for pf)."""
     out, t, truth, _ = runs
     ratios = {}

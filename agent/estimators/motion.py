@@ -1,4 +1,5 @@
-"""Motion model of the paper, eqs. (1)-(2): a uniform random walk.
+"""Motion model of the paper, eqs. (1)-(2): a uniform random walk (and, for
+``pf-fused`` only, :func:`constant_velocity`).
 
 ``p_{t+1} = p_t + T dt`` with ``T = (r / dt) [cos beta, sin beta]``,
 ``r ~ U[0, r_max]``, ``beta ~ U[-pi, pi]``, drawn independently per particle, so the
@@ -45,8 +46,11 @@ def constant_velocity(states: np.ndarray, dt: float, accel_sigma: float, v_max: 
     float array (not the paper's model; ``pf-fused`` only, docs/estimators.md).
 
     White-noise acceleration ``a ~ N(0, accel_sigma^2 I)`` held over the step:
-    ``x <- x + v dt + a dt^2 / 2``, ``v <- v + a dt``, then each speed above ``v_max``
-    is scaled back to ``v_max`` (the mission's top speed bounds the target).
+    ``x <- x + v dt + a dt^2 / 2``, ``v <- damping v + a dt``, then each speed above
+    ``v_max`` is scaled back to ``v_max`` (the mission's top speed bounds the target).
+    ``damping = exp(-dt / tau) < 1`` makes the velocity an Ornstein-Uhlenbeck process
+    (stationary per-axis std ``accel_sigma dt / sqrt(1 - damping^2)``), so over times
+    much longer than ``tau`` the position is a random walk again; 1 = undamped.
     """
     ft = states.dtype.type
     a = rng.standard_normal((states.shape[0], 2), dtype=states.dtype)

@@ -190,8 +190,9 @@ def _fused_sentence(doc: dict) -> str:
             "measure on the undisturbed replay, the time the error's own fluctuation "
             "takes to stay in the band for 1 s), with a peak-to-base ratio of "
             f"{a['mean_ratio']:.2f} (grid {b['mean_ratio']:.2f}, `pf` {c['mean_ratio']:.2f}:"
-            " during a dropout it is a one-agent filter whose baseline is lower, and it "
-            "keeps no memory of the other agent's old particles)")
+            " during a dropout it is a one-agent filter whose baseline is lower, it "
+            "keeps no memory of the other agent's old particles, and its cloud along the "
+            "line of bearing spreads in velocity as well as position)")
         ca, cb = a.get("mean_recovery_control_s"), b.get("mean_recovery_control_s")
         fa, fb = a.get("mean_recovery_first_s"), b.get("mean_recovery_first_s")
         if None not in (ca, cb, fa, fb):
@@ -201,9 +202,11 @@ def _fused_sentence(doc: dict) -> str:
                 "the grid; above its own no-dropout figure it needs "
                 f"{a['mean_recovery_s'] - ca:+.2f} s against {b['mean_recovery_s'] - cb:+.2f} s"
                 f" for the grid, and its first sample back within 1.1x baseline comes after "
-                f"{fa:.2f} s against {fb:.2f} s: it is back at once, but its undisturbed "
-                f"error already takes {ca:.2f} s (grid {cb:.2f} s) to stay in the band for "
-                "1 s, and the definition charges each filter that time")
+                f"{fa:.2f} s against {fb:.2f} s; its undisturbed error takes {ca:.2f} s "
+                f"(grid {cb:.2f} s) to stay in the band for 1 s, a time the definition "
+                "charges each filter (with eq. (2)'s random walk instead of pf-fused's "
+                "constant-velocity model it was 3-4 s: docs/estimators.md, \"pf-fused "
+                "motion\")")
     n = doc["nees"]["tiled"].get("pf-fused", {})
     geo, after = n.get("nominal_geometry", {}), n.get("after", {})
     if geo.get("mean") is not None and after.get("mean") is not None:

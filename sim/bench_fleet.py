@@ -8,12 +8,14 @@ mission's 2,000 particles per particle filter, no dropout), and while it runs sa
 every process of the fleet from ``/proc``:
 
 * CPU share: ``(utime + stime)`` from ``/proc/<pid>/stat`` over a measurement window
-  that starts ``--warmup`` s after launch (start-up excluded; ``auto`` = 8 + 0.75 K s),
+  that starts ``--warmup`` s after the fleet's start-up (when every vehicle has
+  accepted the mission, as ``pfleet loopback`` defines it; ``auto`` = 3 + 0.25 K s),
   as % of one core, per process and per process kind (agent, base, target,
   vehicle-sim: mean per process and total);
 * resident memory: ``VmRSS`` from ``/proc/<pid>/status`` at the end of the window;
 * step overruns: the agents' ``step_overruns`` (a 10 Hz step that started more than
-  one period late, agent/node.py) and step counts from their last Health message;
+  one period late, agent/node.py) and step counts, between their first and last Health
+  messages inside the window;
 * consensus messages per second per agent: the Health counters ``consensus_in.*``
   (messages accepted for the filters) over the window, wall clock;
 * RMSE per filter (worst agent) from the run's summary.
@@ -41,6 +43,10 @@ from protocol.log import read_log
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 ROOT = Path(__file__).resolve().parents[1]
+
+
+#: longest wait for the fleet's start-up before sampling anyway
+STARTUP_TIMEOUT_S = 120.0
 
 
 def cpu_ticks(pid: int) -> int | None:
@@ -93,6 +99,18 @@ def consensus_rate(healths: list[Health], since: float) -> float | None:
         window[-1].time - window[0].time)
 
 
+def window_steps(healths: list[Health], t_a: float, t_b: float) -> tuple[int | None, int | None]:
+    """(step overruns, steps) between the first and the last Health inside the sampling
+    window [t_a, t_b] (the counters are cumulative since the process started: start-up's
+    own overruns are left out); (None, None) without two such Health messages."""
+    inside = [h for h in healths if t_a <= h.time <= t_b]
+    if len(inside) < 2:
+        return None, None
+    first, last = inside[0], inside[-1]
+    return (last.step_overruns - first.step_overruns,
+            int(last.counters.get("steps", 0)) - int(first.counters.get("steps", 0)))
+
+
 def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
     """One fleet of ``k`` agents; per-process figures."""
     run = out / f"k{k}"
@@ -105,12 +123,19 @@ def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     n_expected = 2 * (k + 1) + 1
-    while time.time() - t_launch < warmup and proc.poll() is None:
+    # loopback's --duration counts from the end of its start-up (every vehicle has
+    # accepted the mission: one cache file each); a K = 16 start-up takes ~30 s here
+    ready_by = t_launch + STARTUP_TIMEOUT_S
+    while (len(list((run / "cache").glob("*.mission"))) < k + 1 and proc.poll() is None
+           and time.time() < ready_by):
+        time.sleep(0.2)
+    t_ready = time.time()
+    while time.time() - t_ready < warmup and proc.poll() is None:
         time.sleep(0.2)
     pids = _pids(run)
     t_a = time.time()
     a = {n: cpu_ticks(pid) for n, (pid, _) in pids.items()}
-    window = max(5.0, duration - (t_a - t_launch) - 3.0)
+    window = max(5.0, duration - (t_a - t_ready) - 3.0)
     time.sleep(window)
     t_b = time.time()
     b = {n: cpu_ticks(pid) for n, (pid, _) in pids.items()}
@@ -131,18 +156,19 @@ def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
         if a.get(n) is not None and b.get(n) is not None:
             share = 100.0 * (b[n] - a[n]) / CLK_TCK / (t_b - t_a)
         hs = _healths(run / f"{n}.mcap", n) if kind == "agent" else []
-        h = hs[-1] if hs else None
+        overruns, steps = window_steps(hs, t_a, t_b)
         rows.append({
             "process": n, "kind": kind, "pid": pid, "cpu_pct": share,
             "rss_mib": None if rss.get(n) is None else rss[n] / 1024.0,
-            "step_overruns": h.step_overruns if h else None,
-            "steps": h.counters.get("steps") if h else None,
+            "step_overruns": overruns,
+            "steps": steps,
             "consensus_in_per_s": consensus_rate(hs, t_a) if hs else None,
         })
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() \
         else {}
     return {"k": k, "processes_expected": n_expected, "processes": len(pids),
-            "window_s": t_b - t_a, "exit": proc.returncode, "load_avg": load,
+            "window_s": t_b - t_a, "startup_s": t_ready - t_launch,
+            "exit": proc.returncode, "load_avg": load,
             "particles": summary.get("particles"),
             "rows": rows, "rmse": {f"{r['agent']}/{r['filter']}": r["rmse"]
                                    for r in summary.get("rows", [])},
@@ -275,7 +301,7 @@ def markdown(res: dict[str, Any]) -> str:
 
 
 def _warmup(arg: str, k: int) -> float:
-    return 8.0 + 0.75 * k if arg == "auto" else float(arg)
+    return 3.0 + 0.25 * k if arg == "auto" else float(arg)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -284,7 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--agents", default="2,4,8,12,16", help="comma-separated K values (1-16)")
     p.add_argument("--duration", type=float, default=40.0, help="loopback duration per K (s)")
     p.add_argument("--warmup", default="auto",
-                   help="s after launch before sampling (auto: 8 + 0.75 K)")
+                   help="s after start-up (every vehicle runs the mission) before "
+                        "sampling (auto: 3 + 0.25 K)")
     p.add_argument("--out", default="runs/bench_fleet", help="output directory")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--figure", default=None, metavar="PNG", help="draw the curve to PNG")

@@ -81,6 +81,18 @@ def test_bench_fleet_consensus_rate_from_health():
     assert bench_fleet.consensus_rate(hs, 13.0) is None
 
 
+def test_bench_fleet_counts_overruns_inside_the_window_only():
+    """Health counters are cumulative since start: start-up's overruns must not count."""
+    from protocol import Health
+
+    def h(t: float, overruns: int, steps: int) -> Health:
+        return Health("a1", "agent", t, {"steps": steps}, overruns, None, {})
+
+    hs = [h(1.0, 40, 5), h(10.0, 41, 90), h(11.0, 41, 100), h(20.0, 43, 190), h(30.0, 60, 200)]
+    assert bench_fleet.window_steps(hs, 9.5, 25.0) == (2, 100)
+    assert bench_fleet.window_steps(hs, 25.0, 35.0) == (None, None)  # one Health only
+
+
 def test_bench_fleet_curve_from_runs(tmp_path):
     """The per-kind aggregation, the curve table and the figure (pure, no fleet)."""
     p = bench_fleet.aggregate(_fake_run(2))

@@ -1,10 +1,11 @@
 """``pfleet bench fleet``: the scale curve of a loopback fleet (CPU, memory, overruns).
 
-``pfleet bench fleet [--agents 2,4,8,12,16] [--duration 40] [--warmup auto] [--out DIR]
-[--json] [--figure PNG]``
+``pfleet bench fleet [--agents 2,4,8,12,16] [--duration 40] [--warmup auto] [--mission 1]
+[--out DIR] [--json] [--figure PNG]``
 
 For each K it runs ``pfleet loopback --mission 1 --agents K`` (default rates and the
-mission's 2,000 particles per particle filter, no dropout), and while it runs samples
+mission's filters with 2,000 particles per particle filter, no dropout; ``--mission``
+another number or a mission file), and while it runs samples
 every process of the fleet from ``/proc``:
 
 * CPU share: ``(utime + stime)`` from ``/proc/<pid>/stat`` over a measurement window
@@ -111,12 +112,14 @@ def window_steps(healths: list[Health], t_a: float, t_b: float) -> tuple[int | N
             int(last.counters.get("steps", 0)) - int(first.counters.get("steps", 0)))
 
 
-def bench(k: int, duration: float, warmup: float, out: Path) -> dict[str, Any]:
-    """One fleet of ``k`` agents; per-process figures."""
+def bench(k: int, duration: float, warmup: float, out: Path,
+          mission: str = "1") -> dict[str, Any]:
+    """One fleet of ``k`` agents flying ``mission`` (loopback's --mission); per-process
+    figures."""
     run = out / f"k{k}"
     if (run / "fleet.json").exists():  # a previous run's pids must not be sampled
         shutil.rmtree(run)
-    cmd = [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", "1", "--agents", str(k),
+    cmd = [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", mission, "--agents", str(k),
            "--duration", str(duration), "--run-dir", str(run), "--view", "none",
            "--dropout-schedule", "none"]
     t_launch = time.time()
@@ -273,7 +276,7 @@ def figure(points: list[dict[str, Any]], path: Path) -> None:
     ax[2].plot(ks, series(lambda p: p["overrun_pct"]), "s-", label="step overruns %")
     ax[2].set(xlabel="agents K", title="consensus rate, overruns")
     ax[2].legend(fontsize=7)
-    fig.suptitle("pfleet loopback, mission 1, 10 Hz, 3 filters x 2,000 particles per agent "
+    fig.suptitle("pfleet loopback, 10 Hz, the mission's filters, 2,000 particles each "
                  f"({os.cpu_count()} cores)", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -312,6 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", default="auto",
                    help="s after start-up (every vehicle runs the mission) before "
                         "sampling (auto: 3 + 0.25 K)")
+    p.add_argument("--mission", default="1",
+                   help="mission number or file, as for pfleet loopback (default 1)")
     p.add_argument("--out", default="runs/bench_fleet", help="output directory")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--figure", default=None, metavar="PNG", help="draw the curve to PNG")
@@ -331,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for k in ks:
             print(f"pfleet bench fleet: K = {k} ...", file=sys.stderr, flush=True)
-            res = bench(k, args.duration, _warmup(args.warmup, k), out)
+            res = bench(k, args.duration, _warmup(args.warmup, k), out, args.mission)
             results.append(res)
             points.append(aggregate(res))
             if not args.json:

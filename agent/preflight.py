@@ -4,6 +4,9 @@ One line per check, in this order, each PASS / WARN / FAIL / SKIP with what was 
 and, when it did not pass, what to do:
 
 ``config``     the vehicle config loads and validates (:mod:`agent.config`).
+``sndbuf``     the kernel gives TLS links the send buffer they ask for
+               (``net.core.wmem_max``; :mod:`agent.preflight_link`): WARN when capped
+               at a stock kernel's, FAIL below it; SKIP over plain TCP.
 ``heartbeat``  a HEARTBEAT from the autopilot on ``[mavlink] endpoint`` within
                ``--heartbeat-timeout`` seconds.
 ``gps``        GPS fix type >= 3 (3D) with at least ``--min-satellites`` satellites
@@ -56,7 +59,7 @@ from typing import Any
 
 from agent.clitools import add_log_level, deprecated_alias, setup_logging
 
-CHECKS = ("config", "security", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
+CHECKS = ("config", "security", "sndbuf", "heartbeat", "gps", "peers", "clock", "sensor", "disk")
 PASS, WARN, FAIL, SKIP = "pass", "warn", "fail", "skip"
 #: Rough recording volume of one agent with the default three filters, MB per hour
 #: (states, gossip received, tiles, own publications, step records).
@@ -480,6 +483,10 @@ def gather(a: argparse.Namespace) -> list[Check]:
 
     checks.append(Check("security", SKIP, "--skip") if "security" in skip
                   else check_security(cfg, Check, PASS, WARN, FAIL))
+    from agent.preflight_link import gather_sndbuf
+
+    checks.append(Check("sndbuf", SKIP, "--skip") if "sndbuf" in skip
+                  else gather_sndbuf(cfg, Check, PASS, WARN, FAIL, SKIP))
     if {"heartbeat", "gps"} - skip:
         got = _gather_autopilot(cfg, a)
         checks += [c if c.name not in skip else Check(c.name, SKIP, "--skip") for c in got]

@@ -17,12 +17,23 @@ from typing import Any
 
 from .limits import ZENOH_RX_MAX_MESSAGE_SIZE
 
-#: SO_SNDBUF of every TLS link (8 MiB; the kernel caps it at 2 x net.core.wmem_max).
-#: Zenoh 1.10's TLS link does not expire its lease while a write into a dead peer is
-#: blocked on a full send buffer: with the autotuned buffer a 20 s radio outage under
+#: SO_SNDBUF every TLS link asks for (4 MiB; Linux doubles it: an 8 MiB buffer where
+#: ``net.core.wmem_max`` allows). Zenoh 1.10's TLS link does not expire its lease while a
+#: write into a dead peer is blocked on a full send buffer (its close waits for the write
+#: lock the blocked write holds): with the autotuned buffer a 20 s radio outage under
 #: two-way gossip kept the stale transport alive until after the return
-#: (docs/reconnect.md "Diagnosis"); a buffer that holds more than a lease of traffic does not block.
-TLS_SO_SNDBUF = 8 * 1024 * 1024
+#: (docs/reconnect.md "Diagnosis"); a buffer that holds more than a lease of traffic does
+#: not block. A config file's own ``transport.link.tls.so_sndbuf`` is kept.
+TLS_SO_SNDBUF = 4 * 1024 * 1024
+#: Linux doubles a requested SO_SNDBUF (bookkeeping overhead) after capping the request
+#: at ``net.core.wmem_max``: the buffer a link gets is 2 * min(requested, wmem_max).
+WMEM_MAX_PATH = "/proc/sys/net/core/wmem_max"
+#: A stock kernel's ``net.core.wmem_max`` (212992): its TLS links get 425984 B whatever
+#: is requested. Measured enough for the shipped mission (at most ~120 kB queued into a
+#: dead peer before the lease expired, docs/reconnect.md); below it pfleet is untested.
+STOCK_WMEM_MAX = 212992
+#: What ``deploy/sysctl/90-pfleet-net.conf`` sets, so that TLS_SO_SNDBUF is not capped.
+FIELD_WMEM_MAX = TLS_SO_SNDBUF
 
 
 def harden(conf: Any) -> Any:
@@ -45,9 +56,29 @@ def tls_endpoint(endpoint: str) -> str:
     return re.sub(r"^tcp/", "tls/", endpoint)
 
 
+def effective_sndbuf(requested: int, wmem_max: int) -> int:
+    """The send buffer (bytes) a socket gets for SO_SNDBUF ``requested`` on Linux."""
+    return 2 * min(requested, wmem_max)
+
+
+def read_wmem_max(path: Path | str = WMEM_MAX_PATH) -> int | None:
+    """This kernel's ``net.core.wmem_max`` (None where it cannot be read: not Linux)."""
+    try:
+        return int(Path(path).read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def use_tls(conf: Any, ca: Path | str, cert: Path | str, key: Path | str) -> Any:
-    """Switch a ``zenoh.Config``'s endpoints to mutual TLS with the fleet CA (in place)."""
-    conf.insert_json5("transport/link/tls", json.dumps(tls_settings(ca, cert, key)))
+    """Switch a ``zenoh.Config``'s endpoints to mutual TLS with the fleet CA (in place).
+
+    The TLS link's send buffer is :data:`TLS_SO_SNDBUF` unless the config sets its own.
+    """
+    tls = tls_settings(ca, cert, key)
+    own = json.loads(conf.get_json("transport/link/tls/so_sndbuf"))
+    if isinstance(own, int) and own > 0:
+        tls["so_sndbuf"] = own
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
     for path in ("listen/endpoints", "connect/endpoints"):
         eps = json.loads(conf.get_json(path))
         if isinstance(eps, list):

@@ -216,10 +216,15 @@ def deploy_vehicle_config(vid: str, num_particles: int = 2000, lab: NetnsLab | N
     return text
 
 
-def deploy_zenoh_config(lab: NetnsLab, keys: Path | None) -> str:
+def deploy_zenoh_config(lab: NetnsLab, keys: Path | None, so_sndbuf: int | None = None) -> str:
     """The shipped ``deploy/zenoh/peer-wifi.json5`` with the lab's addresses (and the
-    test's fleet CA; without ``keys`` plain TCP)."""
+    test's fleet CA; without ``keys`` plain TCP). ``so_sndbuf``: the TLS send buffer to
+    request instead of the shipped one (the kernel grants 2 x min(it, wmem_max), so
+    ``protocol.mesh_security.STOCK_WMEM_MAX`` gets exactly a stock kernel's buffer)."""
     text = _lab_edits((_ROOT / "deploy" / "zenoh" / "peer-wifi.json5").read_text(), lab, keys)
+    if so_sndbuf is not None:
+        text, n = re.subn(r"so_sndbuf: \d+", f"so_sndbuf: {so_sndbuf}", text)
+        assert n == 1
     assert "192.168.50." not in text.split("{", 1)[1], "every reference address replaced"
     return text
 

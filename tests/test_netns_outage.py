@@ -7,10 +7,10 @@ own 127.0.0.1) plus ``pfleet agent`` with the shipped ``deploy/config/<id>.toml`
 shipped Zenoh config, ``deploy/zenoh/peer-wifi.json5``: as shipped (mutual TLS, access
 control, signed commands, MAVLink signing; fleet keys made as deploy/README.md says) or
 in the insecure bench mode (plain TCP), only the reference addresses (and the key paths)
-replaced. Test-only edits: the autopilot
-endpoint and small particle counts. ``base`` and ``t`` stay empty (nothing listens:
-their endpoints refuse, as a powered-off host's would not, which only makes the
-agents' retries cheaper).
+replaced. Test-only edits: the autopilot endpoint, small particle counts, and the TLS
+send buffer of a stock kernel (:data:`TLS_SO_SNDBUF`). ``base`` and ``t`` stay empty
+(nothing listens: their endpoints refuse, as a powered-off host's would not, which only
+makes the agents' retries cheaper).
 
 The schedule (one run, both variants at once):
 
@@ -50,6 +50,7 @@ from pathlib import Path
 
 import pytest
 
+from protocol.mesh_security import STOCK_WMEM_MAX
 from protocol.reconnect import peer_lost_within_s
 from tests.netns_lab import (
     NetnsLab,
@@ -78,9 +79,13 @@ HANDSHAKE_SLACK_S = 0.3
 #: main loops (liveliness events are handled at most 0.1 s late, Health ticks at 1 Hz)
 SLACK_S = 1.5
 #: The TLS variant is the shipped default (mutual TLS with Ed25519 fleet keys, access
-#: control, signed commands); its links carry an 8 MiB send buffer, without which Zenoh's
-#: TLS lease did not expire during the outage (docs/reconnect.md "Diagnosis").
+#: control, signed commands); without a send buffer that holds a lease of traffic,
+#: Zenoh's TLS lease did not expire during the outage (docs/reconnect.md "Diagnosis").
+#: It requests a stock kernel's wmem_max as its so_sndbuf, so that its links get exactly
+#: the buffer a stock field kernel grants the shipped 4 MiB request (2 x 212992 B), the
+#: smallest pfleet preflight accepts, whatever this machine's wmem_max (if >= that).
 VARIANTS = ("plain", "tls")
+TLS_SO_SNDBUF = STOCK_WMEM_MAX
 
 
 @dataclass
@@ -108,7 +113,8 @@ def _start(run: Run, procs: Procs, ca: Path | None) -> None:
     for vid in AGENTS:
         host_dir = run.dir / vid
         host_dir.mkdir(parents=True)
-        (host_dir / "zenoh.json5").write_text(deploy_zenoh_config(run.lab, ca))
+        (host_dir / "zenoh.json5").write_text(deploy_zenoh_config(
+            run.lab, ca, TLS_SO_SNDBUF if ca is not None else None))
         # no base station here: each vehicle runs the mission it cached (accepted before)
         (host_dir / f"{vid}.toml").write_text(deploy_vehicle_config(
             vid, NUM_PARTICLES, run.lab, ca, run.dir / "state",

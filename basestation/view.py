@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from basestation.monitor import Monitor, counter_totals
+from basestation.outages import real_outages as outages
 from basestation.security_view import security_lines
 from protocol import Health
 
@@ -91,15 +92,7 @@ def _window_text(w: tuple[float, float, dict[str, Any], str], now: float) -> str
 
 def real_outages(m: Monitor) -> list[str]:
     """``sender>receiver <s>s[ gone]`` for each link a receiver's last Health reports out."""
-    out = []
-    for proc, (_rt, h) in sorted(m.health.items()):
-        for peer, st in sorted(h.peers.items()):
-            since = st.get("down_since")
-            if st.get("up") or not isinstance(since, (int, float)):
-                continue
-            gone = " gone" if st.get("alive") is False else ""
-            out.append(f"{peer}>{proc} {max(0.0, h.time - since):.0f}s{gone}")
-    return out
+    return [f"{o.link} {o.seconds:.0f}s{' gone' if o.gone else ''}" for o in outages(m)]
 
 
 def mission_text(h: Health, version: int | None) -> tuple[str, bool]:

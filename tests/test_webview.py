@@ -92,6 +92,32 @@ def test_picture_and_snapshot():
                for c in s["commands"])
 
 
+def test_snapshot_shows_real_outages_apart_from_emulated_link_loss():
+    """A receiver's Health says it hears nothing from a peer (protocol/peers.py): the
+    snapshot lists it under real_outages and in its matrix cell, apart from the
+    commanded windows and rules (the page draws the two differently)."""
+    m = load(MISSION)
+    mon, pic = Monitor(target="t"), Picture()
+    peers = {"a1": {"up": False, "alive": False, "heard_age": 12.0, "lost": 1,
+                    "down_since": 20.0},
+             "t": {"up": False, "alive": True, "heard_age": 1.5, "lost": 1,
+                   "down_since": 30.5},
+             "base": {"up": True, "alive": True, "heard_age": 0.1, "lost": 0,
+                      "down_since": None}}
+    msg = Health("a2", "agent", 32.0, {}, peers=peers)
+    mon.on_message("k", msg, 32.0)
+    pic.on_message("k", msg, 32.0)
+    f = Frame(m.name, 40.0, tuple((v.id, v.role) for v in m.vehicles))
+    s = json.loads(json.dumps(snapshot(mon, pic, 32.5, f), allow_nan=False))
+    assert s["windows"] == []  # nothing commanded ...
+    assert s["real_outages"] == [
+        {"link": "a1>a2", "from": "a1", "to": "a2", "seconds": 12.0, "gone": True},
+        {"link": "t>a2", "from": "t", "to": "a2", "seconds": 1.5, "gone": False}]
+    cells = {(c["from"], c["to"]): c for c in s["links"]["cells"]}
+    assert cells[("a1", "a2")]["real_outage"] == 12.0 and cells[("a1", "a2")]["rules"] == []
+    assert cells[("a2", "a1")]["real_outage"] is None  # a1 sent no Health: not known
+
+
 def test_control_parse():
     agents, vehicles = ("a1", "a2"), ("a1", "a2", "t")
     c = control.parse({"action": "dropout", "links": ["a1>a2"], "seconds": 5}, agents, vehicles)

@@ -4,9 +4,10 @@ Debian's ``chromium`` driven by Playwright (``.ci/run`` installs chromium where 
 ``PFLEET_CHROMIUM`` names another binary). One ``pfleet loopback --web`` run (mission 1,
 2 agents, no scheduled dropout) is shared, in this order: the base station's page
 loads, shows the vehicles, updates at >= 2 Hz, and a click on "Dropout all links for
-4 s" gives acknowledged link commands; ``pfleet view`` shows the fleet read-only; when
+4 s" gives acknowledged link commands; ``pfleet view`` shows the fleet read-only; a
+real outage (a1's process stopped for 5 s) shows apart from emulated link loss; when
 the run is stopped (Ctrl-C: the summary is still written), the click is a link-loss
-window in its summary.json.
+window in its summary.json and the outage a real one.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: (as long as they need: ~12 s on an idle machine, much longer on a loaded one)
 DURATION_S = 180.0
 DROPOUT_S = 4
+OUTAGE_S = 5  # a1 stopped: a real outage (test_a_real_outage_shows_apart_from_...)
 
 
 def _get(url: str) -> int:
@@ -164,6 +166,34 @@ def test_pfleet_view_is_read_only(fleet, browser):
     assert view.returncode == 0, out
 
 
+def test_a_real_outage_shows_apart_from_emulated_link_loss(fleet, browser):
+    """a1's process stopped (SIGSTOP, its pid from RUN_DIR/fleet.json) for OUTAGE_S: a2
+    hears nothing from it, a real outage, which the page shows on its own status line
+    and as an outlined OUT cell, not as the shaded link loss of a commanded window."""
+    _, run_dir, url, shared = fleet
+    t_click = shared.get("t_click", 0.0)
+    time.sleep(max(0.0, t_click + DROPOUT_S + 0.5 - time.time()))  # the window is over
+    pid = json.loads((run_dir / "fleet.json").read_text())["processes"]["a1"]["pid"]
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page.goto(url)
+    page.wait_for_selector("#vehicles tr[data-vehicle=a1]", timeout=15_000)
+    assert not page.is_visible("#realstate")
+    t_stop = time.time()
+    os.kill(pid, signal.SIGSTOP)
+    try:  # a2: silence after 1 s, reported in its next 1 Hz Health
+        page.wait_for_selector("#realstate >> text=a1>a2", timeout=OUTAGE_S * 1000)
+        cell = page.get_by_label("link a1 to a2")
+        assert "OUT" in cell.inner_text() and "real" in cell.get_attribute("class")
+        assert "lossy" not in cell.get_attribute("class")  # nothing commanded
+        assert page.inner_text("#linkstate") == "links: nominal"
+    finally:
+        time.sleep(max(0.0, t_stop + OUTAGE_S - time.time()))
+        os.kill(pid, signal.SIGCONT)
+    page.wait_for_selector("#realstate", state="hidden", timeout=15_000)  # back
+    page.close()
+    shared["t_stop"] = t_stop
+
+
 def test_the_click_is_a_link_loss_window_in_the_summary(fleet):
     proc, run_dir, _, shared = fleet
     assert "t_click" in shared, "the page test did not click"
@@ -178,6 +208,12 @@ def test_the_click_is_a_link_loss_window_in_the_summary(fleet):
     # the window starts at the click (delivery slack 1 s) and lasts the 4 s asked for
     assert abs(t0 + window[0] - t_click) < 1.5, (t0 + window[0], t_click)
     assert window[1] - window[0] == pytest.approx(DROPOUT_S, abs=0.1)
+    # the real outage is listed apart, from a2's own log: a1>a2 from the stop, ~OUTAGE_S
+    if "t_stop" in shared:
+        real = [o for o in summary["real_outages"] if o["link"] == "a1>a2"
+                and abs(t0 + o["start"] - shared["t_stop"]) < 1.0]
+        assert len(real) == 1 and OUTAGE_S - 1.0 < real[0]["length"] < OUTAGE_S + 3.0, \
+            summary["real_outages"]
     # the base station logged the acks (logging to stderr: what journald keeps)
     log = (run_dir / "logs" / "base.log").read_text()
     assert "pfleet.base INFO a1 acked link dropout *" in log

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from basestation.monitor import Monitor
+from basestation.outages import real_outages
 from protocol import Bearing, Health, Message, ParticleSubset, VehicleState
 
 #: trail points kept per vehicle, one per TRAIL_STEP_M moved (~2 min at 1 m/s)
@@ -205,15 +206,18 @@ def snapshot(m: Monitor, pic: Picture, now: float, f: Frame, seq: int = 0) -> di
                  "bearing": _r(b.bearing, 4), "sigma": _r(b.sigma, 4), "age": _r(now - t, 1)}
                 for a, (t, b) in sorted(pic.bearings.items())]
     agents = [vid for vid, role in vehicles if role == "agent"]
+    real = {o.link: o for o in real_outages(m)}
     cells = []
     for s in agents:
         for r in agents:
             if s == r:
                 continue
             rate, lost = pic.links.rates.get((s, r), (None, None))
+            out = real.get(f"{s}>{r}")
             cells.append({"from": s, "to": r, "rate": _r(rate, 1),
                           "drop_pct": None if lost is None else round(100.0 * lost, 1),
-                          "rules": [rule_text(w[2]) for w in f.windows if covers(w[2], s, r)]})
+                          "rules": [rule_text(w[2]) for w in f.windows if covers(w[2], s, r)],
+                          "real_outage": None if out is None else _r(out.seconds, 1)})
     windows = [{"links": list(w[2].get("links", [])), "rule": rule_text(w[2]), "source": w[3],
                 "left": None if math.isinf(w[1]) else _r(w[1] - now, 1)} for w in f.windows]
     return {
@@ -224,5 +228,7 @@ def snapshot(m: Monitor, pic: Picture, now: float, f: Frame, seq: int = 0) -> di
         "truth": next((v for v in vrows if v["target"]), None),
         "estimates": estimates, "clouds": clouds, "bearings": bearings,
         "links": {"agents": agents, "cells": cells}, "windows": windows,
+        "real_outages": [{"link": o.link, "from": o.sender, "to": o.receiver,
+                          "seconds": _r(o.seconds, 1), "gone": o.gone} for o in real.values()],
         "commands": list(f.commands), "events": list(f.events[-EVENTS_SHOWN:]),
     }

@@ -136,6 +136,11 @@ function render() {
     `${w.rule} on ${w.links.join(",")} [${w.source}${w.left === null ? "" : `, ${fmt(w.left)} s left`}]`).join("; ")
     : "links: nominal";
   ls.className = s.windows.length ? "warn" : "";
+  const rs = $("realstate"), real = s.real_outages || [];
+  rs.hidden = real.length === 0;
+  rs.textContent = real.length ? "REAL OUTAGES (sender>receiver): " + real.map((o) =>
+    `${o.link} ${fmt(o.seconds, 0)} s${o.gone ? " gone" : ""}`).join("; ") : "";
+  rs.className = real.length ? "warn" : "";
   buildControls(s);
 
   const vb = $("vehicles").tBodies[0];
@@ -169,12 +174,14 @@ function render() {
     for (const b of agents) {
       const c = cells[`${a}>${b}`];
       if (!c) { tr.appendChild(el("td", "·")); continue; }
+      const out = c.real_outage === null || c.real_outage === undefined ? "" : ` · OUT ${fmt(c.real_outage, 0)} s`;
       const td = el("td", `${fmt(c.rate)}/s · ${c.drop_pct === null ? "-" : fmt(c.drop_pct, 0) + " %"}` +
-                          (c.rules.length ? ` · ${c.rules.join(",")}` : ""));
+                          (c.rules.length ? ` · ${c.rules.join(",")}` : "") + out);
       td.setAttribute("aria-label", `link ${a} to ${b}`);
       td.title = "click: choose this link in the controls";
       td.onclick = () => { $("ctl-from").value = a; $("ctl-to").value = b; labelButtons(); };
-      if (c.rules.length || (c.drop_pct || 0) > 50) td.className = "lossy";
+      td.classList.toggle("lossy", c.rules.length > 0 || (c.drop_pct || 0) > 50);
+      td.classList.toggle("real", out !== "");
       tr.appendChild(td);
     }
     rows.push(tr);

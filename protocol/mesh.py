@@ -21,6 +21,7 @@ from typing import Any
 import zenoh
 
 from .codec import decode, encode
+from .dialling import apply_dialling
 from .errors import MessageError
 from .inbox import Inbox, LivelinessEvent, Received, TransportChange
 from .keys import Keys
@@ -57,7 +58,8 @@ def make_config(spec: Mapping[str, Any] | str | os.PathLike | zenoh.Config | Non
     and ``connect`` (endpoint lists), ``multicast_scouting`` and ``gossip_scouting``
     (bool), ``config_file`` (a Zenoh JSON5 file loaded first; the other keys override it).
     Every config built here gets the radio link tuning of :mod:`protocol.reconnect`
-    (connect retry, lease, keep-alive) where it does not set its own.
+    (connect retry, lease, keep-alive) where it does not set its own, and dials only
+    the endpoints the fixed per-pair direction of :mod:`protocol.dialling` gives it.
     """
     if isinstance(spec, zenoh.Config):
         return spec
@@ -95,6 +97,7 @@ def make_config(spec: Mapping[str, Any] | str | os.PathLike | zenoh.Config | Non
                 raise MeshConfigError(f"zenoh.{name}: expected true/false")
             conf.insert_json5(path, json.dumps(spec[name]))
     apply_reconnect(conf)
+    apply_dialling(conf)
     return harden(conf)
 
 

@@ -4,29 +4,31 @@ Every Zenoh config pfleet builds goes through :func:`protocol.mesh.make_config`,
 calls :func:`apply_reconnect`; the shipped ``deploy/zenoh/*.json5`` carry the same values
 literally (``tests/test_reconnect.py`` checks both). The settings (Zenoh 1.10 keys):
 
-``connect/retry``                 ``period_init_ms`` 200, ``period_max_ms`` 300,
+``connect/retry``                 ``period_init_ms`` 100, ``period_max_ms`` 150,
                                   ``period_increase_factor`` 1.5. Zenoh's default
                                   (1000 / 4000 / 2) leaves a returning boat unheard for
-                                  2.6-3.0 s; 200 / 500 / 1.5 brought it to ~0.06 s in the
-                                  issue's measurement, but leaves a worst case of 0.5 s +
-                                  the handshake (the next attempt may be 0.5 s away), over
-                                  the 0.5 s budget; 300 keeps the worst case inside it.
+                                  2.6-3.0 s. With one dialler per pair
+                                  (:mod:`protocol.dialling`) the dialler's attempts to a
+                                  peer whose packets vanish each hang for the open timeout
+                                  below, so an attempt starts every open timeout + period:
+                                  0.3 + 0.15 s keeps the next attempt after a return
+                                  within 0.45 s, plus the handshake.
 ``transport/link/tx/lease``       3000 ms (default 10000): a peer that sends nothing for
                                   this long is declared gone (its liveliness tokens
                                   vanish) and reconnected by the retry above.
 ``transport/link/tx/keep_alive``  4 (default): a keep-alive every lease / 4 = 750 ms on
                                   an otherwise idle link.
-``transport/unicast/open_timeout`` 1000 ms (default 10000): how long one connection
-                                  attempt may take. When the radio is out of range the
-                                  peer's packets just vanish, so an attempt hangs (TCP
-                                  resends its SYN after 1, 3, 7 s) until this timeout; the
-                                  next attempt only starts after it. With the default a
-                                  returning peer can wait seconds for the next SYN
-                                  (measured up to 1.5 s on the lab, 3.5 s possible).
+``transport/unicast/open_timeout`` 300 ms (default 10000): how long one connection
+                                  attempt (TCP, TLS and Zenoh's handshake) may take. When
+                                  the radio is out of range the peer's packets just
+                                  vanish, so an attempt hangs until this timeout (TCP
+                                  would resend its SYN only after 1 s); the next attempt
+                                  only starts after it. 1000 ms gave heals of 0.9-1.3 s
+                                  with one dialler (docs/reconnect.md "Dialling direction").
 
 Trade-off (deploy/README.md, "Reconnection"): a shorter retry period costs connect
 attempts to an absent peer (with our own radio off they fail locally, sending nothing;
-to a silent peer each attempt is one TCP SYN, at most one per 1.3 s per endpoint with
+to a silent peer each attempt is one TCP SYN, at most one per 0.45 s per pair with
 the open timeout below; no TLS handshake until TCP connects); a shorter lease turns a radio
 gap longer than 3 s into a "peer gone" event and a new session (handshake, TLS included,
 re-declared subscribers and tokens; what was queued for that peer is lost), and an
@@ -34,7 +36,8 @@ outage shorter than the lease heals only when TCP retransmits (its back-off), so
 cost up to about the lease on return. 3 s is the middle: a WiFi roam or a hull shadow of
 a second or two keeps the session; a boat out of range is seen gone within 3-4 s. A
 shorter open timeout retries a silent peer sooner but fails a handshake slower than it
-(TCP + TLS + Zenoh's own: about 5 round trips, so 1 s tolerates 200 ms round trips).
+(TCP + TLS + Zenoh's own: about 4-5 round trips, so 300 ms tolerates round trips up to
+~60 ms; raise it at the edge of range where they are longer, at the price of heal time).
 
 Rule for a config file: a key the file does not set (or sets to Zenoh's own default)
 gets the tuned value; a file that sets another value keeps it.
@@ -46,13 +49,13 @@ import json
 from typing import Any, Protocol
 
 #: connect retry (ms, factor): ``connect/retry``
-CONNECT_RETRY: dict[str, Any] = {"period_init_ms": 200, "period_max_ms": 300,
+CONNECT_RETRY: dict[str, Any] = {"period_init_ms": 100, "period_max_ms": 150,
                                  "period_increase_factor": 1.5}
 #: link lease (ms) and keep-alives per lease: ``transport/link/tx/{lease,keep_alive}``
 LEASE_MS = 3000
 KEEP_ALIVE = 4
 #: one connection attempt at most (ms): ``transport/unicast/open_timeout``
-OPEN_TIMEOUT_MS = 1000
+OPEN_TIMEOUT_MS = 300
 #: Zenoh 1.10's own defaults (a file value equal to these counts as "not set")
 ZENOH_DEFAULT_LEASE_MS = 10000
 ZENOH_DEFAULT_KEEP_ALIVE = 4

@@ -4,8 +4,9 @@ For mission N with K agents it starts, each as its own process in its own sessio
 (process group): one ``pfleet vehicle-sim`` per vehicle (K agents + the target), one
 ``pfleet agent`` per vehicle (the K agents and the target process, configs generated
 into ``RUN_DIR/config/``), and ``pfleet base`` with its live view. Zenoh: peer mode,
-every process listening on its own ``tcp/127.0.0.1:<free port>`` and connecting to all
-the others, multicast scouting off (so two loopback fleets never mix). MAVLink: one
+every process listening on its own ``tcp/127.0.0.1:<free port>`` and listing every
+process's endpoint (its own too), so that each pair has one dialler, the lower port
+(:mod:`protocol.dialling`), multicast scouting off (so two loopback fleets never mix). MAVLink: one
 UDP port per vehicle (``udpout`` from the simulator to the vehicle process's ``udpin``).
 
 ``--duration`` counts from the end of start-up: when every vehicle process has accepted
@@ -219,9 +220,9 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             "--sysid", str(v.sysid), "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}",
             "--heading", f"{v.heading_deg % 360.0:.1f}", "--seed", str(seed + i),
             "--log-level", "WARNING"), logs / f"sim-{v.id}.log", "vehicle-sim"))
-        others = [e for n, e in fleet.endpoints.items() if n != v.id]
-        cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id], others, seed + 10 * i,
-                           keys)
+        # every host lists every endpoint, its own too: one dialler per pair (protocol/dialling.py)
+        cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id],
+                           list(fleet.endpoints.values()), seed + 10 * i, keys)
         if real is not None and v.role == "agent":
             cfg = real.configure(cfg, v.id)
         cfg_path = run_dir / "config" / f"{v.id}.toml"
@@ -241,7 +242,7 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
                  "--view", view, "--log-level", log_level, "--web", web]
     base_args += (["--insecure"] if keys is None else
                   ["--keys", str(keys), "--state-dir", str(run_dir / "state")])
-    for n in names:
+    for n in [*names, "base"]:
         base_args += ["--connect", fleet.endpoints[n]]
     fleet.procs.append(Proc("base", _pfleet(*base_args), logs / "base.log", "base",
                             tty=view == "tty"))

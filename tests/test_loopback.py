@@ -94,7 +94,9 @@ def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
         cfg = load_config(path)
         assert cfg.deprecations == ()
         assert cfg.vehicle.id == v.id and cfg.vehicle.role == v.role
-        assert not cfg.zenoh.multicast_scouting and len(cfg.zenoh.connect) == 5
+        # every endpoint, its own too: one dialler per pair (protocol/dialling.py)
+        assert not cfg.zenoh.multicast_scouting and len(cfg.zenoh.connect) == 6
+        assert fleet.endpoints[v.id] in cfg.zenoh.connect
         assert cfg.mission_cache_path == tmp_path / "cache" / f"{v.id}.mission"
         ap = applied(cfg, again)  # and it can run the mission the base station sends
         assert cfg.security.keys_dir == tmp_path / "keys" and not cfg.security.insecure
@@ -107,8 +109,8 @@ def test_generated_configs_are_valid_agent_configs(tmp_path: Path) -> None:
 
 
 def test_sixteen_agent_fleet_plan(tmp_path: Path) -> None:
-    """K = 16 (issue 15): 35 processes, one port each, every vehicle process connected to
-    all the others, the mission's default rates and 2,000 particles on every agent, and
+    """K = 16 (issue 15): 35 processes, one port each, every vehicle process listing
+    every endpoint, the mission's default rates and 2,000 particles on every agent, and
     the written mission reloads as the fleet run."""
     m = with_agents(sim.missions.load(1), 16)
     fleet = plan(m, tmp_path, seed=1, particles=None, view="none", duration=10.0)
@@ -120,7 +122,7 @@ def test_sixteen_agent_fleet_plan(tmp_path: Path) -> None:
     for v in m.agents:
         cfg = load_config(tmp_path / "config" / f"{v.id}.toml")
         ap = applied(cfg, sent)
-        assert len(cfg.zenoh.connect) == 17 and ap.step_rate_hz == m.agent.step_hz
+        assert len(cfg.zenoh.connect) == 18 and ap.step_rate_hz == m.agent.step_hz
         assert ap.filter("pf").params["M"] == 2000 and ap.filter("pf").gossip_rate_hz == 2.0
     assert sent == m
 

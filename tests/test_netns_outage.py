@@ -25,8 +25,10 @@ What it proves, from the agents' own run logs (MCAP):
 * the outage costs at most :data:`HEAL_BUDGET_S` (0.5 s) beyond its own length: every
   gossip message (pf-spread particles) the sender published from 0.5 s after the link
   returned on reached the receiver; the Zenoh session (transport) was back within
-  0.5 s plus a handshake slack (:data:`HANDSHAKE_SLACK_S`: the next attempt is at most
-  0.3 s away, then TCP, TLS and Zenoh's handshake on a loaded machine); the first gossip received
+  0.5 s plus a handshake slack (:data:`HANDSHAKE_SLACK_S`: a1 is the pair's one dialler
+  (protocol/dialling.py) and the host that stayed, the worse case: its next attempt is
+  at most open timeout + retry period = 0.45 s away, then TCP, TLS and Zenoh's
+  handshake on a loaded machine); the first gossip received
   after the return is reported (it also waits for the sender's own 2 Hz schedule);
 * liveliness reports the peer lost within ``protocol.reconnect.peer_lost_within_s()``
   (lease + one keep-alive: 3.75 s) plus scheduling slack, and back on return;
@@ -247,7 +249,8 @@ def test_a_20s_outage_costs_at_most_half_a_second_beyond_its_length(runs, varian
         fig = heal_figures(run, receiver)
         print(f"{variant} {sender}>{receiver}: {fig}")  # the figures (pytest -s)
         assert fig["transport_back"] is not None, f"{variant}: no session back at {receiver}"
-        # the session: the next connection attempt (at most period_max_ms = 0.3 s away)
+        # the session: a1's next connection attempt (at most open timeout + period_max_ms
+        # = 0.45 s away: its attempts to the vanished a2 hang for the open timeout)
         # plus the handshake (TLS included), slower on a loaded 2-core machine
         assert fig["transport_back"] <= HEAL_BUDGET_S + HANDSHAKE_SLACK_S, (variant, fig)
         # every gossip message sent from 0.5 s after the return on got through
@@ -308,9 +311,8 @@ def test_a_one_way_cut(runs, variant) -> None:
     rev = [o for o in real if o["link"] == "a2>a1"]
     # a2 stops hearing a1 at the cut ...
     assert len(fwd) == 1 and c - 0.5 <= fwd[0]["start"] <= c + 0.1, (variant, real)
-    # back after the return: a silent peer is retried once per open timeout (1 s) +
-    # 0.3 s, and a session reopened by both sides at once sometimes carries no data for
-    # a second or two (docs/reconnect.md): a 4 s bound, this is not the heal test
+    # back after the return: a1 retries the silent a2 once per open timeout (0.3 s) +
+    # 0.15 s; a generous 4 s bound, this is not the heal test
     assert r <= fwd[0]["end"] <= r + 4.0, (variant, real)
     # ... and a1 loses a2 too, but not before the cut, nor longer (TCP needs both ways)
     assert all(o["start"] >= c - 0.5 and o["end"] is not None and o["end"] <= fwd[0]["end"]

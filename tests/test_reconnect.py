@@ -42,12 +42,16 @@ def _free_port() -> int:
 
 
 def test_the_tuning_is_what_the_issue_measured() -> None:
-    # the issue's 200 / 500 / 1.5 with the maximum period cut to 300 ms, so that the next
-    # attempt plus a handshake fits the 0.5 s heal budget (protocol/reconnect.py)
-    assert CONNECT_RETRY == {"period_init_ms": 200, "period_max_ms": 300,
+    # one dialler per pair (protocol/dialling.py): to a peer whose packets vanish an
+    # attempt starts every open timeout + period, which must fit the 0.5 s heal budget
+    # with the handshake (protocol/reconnect.py; the lab: docs/reconnect.md)
+    assert CONNECT_RETRY == {"period_init_ms": 100, "period_max_ms": 150,
                              "period_increase_factor": 1.5}
+    assert OPEN_TIMEOUT_MS + CONNECT_RETRY["period_max_ms"] <= 450
     assert LEASE_MS < 10_000 and KEEP_ALIVE >= 3  # shorter than Zenoh's default lease
-    assert 500 <= OPEN_TIMEOUT_MS < 10_000  # bounded, yet long enough for a TLS handshake
+    # bounded, yet long enough for TCP + TLS + Zenoh's handshake (4-5 round trips of
+    # up to ~60 ms) and shorter than TCP's 1 s SYN resend (an attempt is one SYN)
+    assert 300 <= OPEN_TIMEOUT_MS < 1000
     assert peer_lost_within_s() == pytest.approx(3.75)
 
 
@@ -112,7 +116,7 @@ def test_a_returning_peer_is_reconnected_within_the_retry_period() -> None:
             while not opened and time.monotonic() < deadline:
                 time.sleep(0.01)
             assert opened, "b never connected"
-        time.sleep(3.5)  # b retries every <= 0.5 s meanwhile (default: at 1, 3, 7 s)
+        time.sleep(3.5)  # b retries every <= 0.15 s meanwhile (default: at 1, 3, 7 s)
         with zenoh.open(json_copy(listen)):
             back = time.monotonic()
             deadline = back + 5
@@ -120,7 +124,7 @@ def test_a_returning_peer_is_reconnected_within_the_retry_period() -> None:
                 time.sleep(0.01)
             assert len(opened) == 2, "b did not reconnect"
             heal = opened[1] - back
-    # 0.3 s retry period + handshake; the default (3.5 s here) fails this; 2-core CI slack
+    # 0.15 s retry period + handshake; the default (3.5 s here) fails this; 2-core CI slack
     assert heal < 1.0, heal
 
 

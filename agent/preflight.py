@@ -388,8 +388,9 @@ def _gather_autopilot(cfg: Any, a: argparse.Namespace) -> list[Check]:
 
 
 def _gather_mesh(cfg: Any, a: argparse.Namespace) -> tuple[dict[str, str], set[str],
-                                                         dict[str, list[float]]]:
-    """Endpoint probes, liveliness members and clock-offset samples."""
+                                                         dict[str, list[float]],
+                                                         dict[str, float]]:
+    """Endpoint probes, liveliness members, clock-offset samples and TCP connect times."""
     from agent.node import zenoh_spec
     from protocol.inbox import Inbox
     from protocol.keys import Keys
@@ -397,7 +398,12 @@ def _gather_mesh(cfg: Any, a: argparse.Namespace) -> tuple[dict[str, str], set[s
 
     spec = zenoh_spec(cfg)
     listen = zenoh_endpoints(spec, "listen")
-    endpoints = {e: probe_endpoint(e, a.peer_timeout, listen) for e in zenoh_endpoints(spec)}
+    endpoints: dict[str, str] = {}
+    connect_s: dict[str, float] = {}
+    for e in zenoh_endpoints(spec):
+        t = time.monotonic()
+        endpoints[e] = probe_endpoint(e, a.peer_timeout, listen)
+        connect_s[e] = time.monotonic() - t
     keys = Keys(cfg.prefix)
     # Listen nowhere: the vehicle's own process may hold its listen port.
     session_spec = {**spec, "listen": []}
@@ -422,7 +428,7 @@ def _gather_mesh(cfg: Any, a: argparse.Namespace) -> tuple[dict[str, str], set[s
             info = keys.parse(key)
             if info is not None:
                 members.add(info.owner)
-    return endpoints, members, offsets
+    return endpoints, members, offsets, connect_s
 
 
 def _gather_sensor(cfg: Any, listen_s: float) -> Check:
@@ -494,14 +500,17 @@ def gather(a: argparse.Namespace) -> list[Check]:
         checks += [Check("heartbeat", SKIP, "--skip"), Check("gps", SKIP, "--skip")]
     if {"peers", "clock"} - skip:
         try:
-            endpoints, members, offsets = _gather_mesh(cfg, a)
+            endpoints, members, offsets, connect_s = _gather_mesh(cfg, a)
         except Exception as e:  # a bad Zenoh config, a failed session
             err = f"cannot open the Zenoh session: {e}"
             fix = "check the [zenoh] section / zenoh.json5 (protocol/README.md, deploy/zenoh)"
             checks += [Check("peers", FAIL, err, fix), Check("clock", SKIP, "no Zenoh session")]
         else:
             expect = [x for x in a.expect.split(",") if x] if a.expect else []
-            checks.append(check_peers(cfg.vehicle.id, endpoints, members, expect))
+            from agent.preflight_link import handshake_room, open_timeout_s
+
+            checks.append(handshake_room(check_peers(cfg.vehicle.id, endpoints, members, expect),
+                                         endpoints, connect_s, open_timeout_s(cfg), Check, WARN))
             checks.append(check_clock(offsets, a.max_clock_offset, a.listen_for))
         checks = [c if c.name not in skip else Check(c.name, SKIP, "--skip") for c in checks]
     else:

@@ -56,6 +56,9 @@ LEASE_MS = 3000
 KEEP_ALIVE = 4
 #: one connection attempt at most (ms): ``transport/unicast/open_timeout``
 OPEN_TIMEOUT_MS = 300
+#: round trips of one connection attempt: TCP 1, TLS 1.3 with client certificates ~1.5,
+#: Zenoh's init and open exchanges 2 (what must fit into OPEN_TIMEOUT_MS)
+HANDSHAKE_ROUND_TRIPS = 4.5
 #: Zenoh 1.10's own defaults (a file value equal to these counts as "not set")
 ZENOH_DEFAULT_LEASE_MS = 10000
 ZENOH_DEFAULT_KEEP_ALIVE = 4

@@ -1,4 +1,5 @@
-"""The TLS send buffer (protocol/mesh_security.py, agent/preflight_link.py).
+"""The TLS send buffer (protocol/mesh_security.py, agent/preflight_link.py), and
+preflight's warning when a peer is too far for the open timeout's handshake.
 
 A Zenoh 1.10 TLS link needs a send buffer that holds a lease of traffic into a dead
 peer (docs/reconnect.md "Diagnosis"). These check the pieces that make sure it gets one:
@@ -126,3 +127,28 @@ def test_preflight_reads_the_request_from_the_vehicles_secured_config(tmp_path: 
         assert c.data["requested"] == want and c.data["wmem_max"] == read_wmem_max(), c
         assert c.status == (FAIL if c.data["effective"] < 2 * STOCK_WMEM_MAX else
                             PASS if c.data["effective"] == 2 * want else WARN), c
+
+
+def test_a_slow_tcp_connect_warns_that_the_handshake_may_not_fit_the_open_timeout() -> None:
+    from agent.preflight import check_peers
+    from agent.preflight_link import handshake_room
+    from protocol.reconnect import HANDSHAKE_ROUND_TRIPS, OPEN_TIMEOUT_MS
+
+    eps = {"tcp/192.168.50.10:7447": "ok", "tcp/192.168.50.11:7447": "self",
+           "tcp/192.168.50.12:7447": "ok"}
+    peers = check_peers("a1", eps, ["a1", "a2", "base"])
+    assert peers.status == PASS
+    timeout = OPEN_TIMEOUT_MS / 1000.0
+    fast = {"tcp/192.168.50.10:7447": 0.004, "tcp/192.168.50.11:7447": 0.5,  # self: ignored
+            "tcp/192.168.50.12:7447": 0.9 * timeout / HANDSHAKE_ROUND_TRIPS}
+    assert handshake_room(peers, eps, fast, timeout, Check, WARN) is peers
+    slow = {**fast, "tcp/192.168.50.12:7447": 0.08}  # 80 ms x 4.5 > 300 ms
+    c = handshake_room(peers, eps, slow, timeout, Check, WARN)
+    assert c.status == WARN and "tcp/192.168.50.12:7447 80 ms" in c.detail
+    assert "300 ms open timeout" in c.detail and "open_timeout" in c.fix
+    assert c.data["members"] == ["a2", "base"]
+    assert c.data["connect_ms"]["tcp/192.168.50.12:7447"] == 80
+    # a failing peers check stays what it is; no timeout known: nothing to say
+    down = check_peers("a1", {**eps, "tcp/192.168.50.12:7447": "Connection refused"}, ["a1"])
+    assert handshake_room(down, eps, slow, timeout, Check, WARN) is down
+    assert handshake_room(peers, eps, slow, None, Check, WARN) is peers

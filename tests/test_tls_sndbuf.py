@@ -28,9 +28,7 @@ from protocol.mesh_security import (
     read_wmem_max,
     use_tls,
 )
-
-ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = sorted((ROOT / "deploy" / "zenoh").glob("*.json5"))
+from tests.test_reconnect import ROOT, SHIPPED  # the shipped deploy/zenoh/*.json5
 
 
 def _verdict(tls: bool, requested: int | None, wmem_max: int | None) -> Check:

@@ -147,8 +147,10 @@ def _schedule(runs: list[Run], procs: list[Procs]) -> None:
             th.start()
         for th in threads:
             th.join()
+        done = time.time()  # after it (``ip``/``nft`` can take a while on a loaded machine)
         for r in runs:
             r.marks[name] = t
+            r.marks[f"{name}_done"] = done
 
     mark("cut", NetnsLab.radio_off, ["a2"])
     time.sleep(OUTAGE_S)
@@ -305,12 +307,16 @@ def test_a_one_way_cut(runs, variant) -> None:
     run = runs[variant]
     t0 = run.marks["cut"]
     c, r = run.marks["oneway_cut"] - t0, run.marks["oneway_return"] - t0
-    real = [o for o in run.summary["real_outages"] if o["start"] >= c - 1.0]
+    c_done = run.marks["oneway_cut_done"] - t0
+    # the windows the cut can have caused: not over before the cut was in place (a
+    # scheduling stall of a loaded machine just before it is not the cut's)
+    real = [o for o in run.summary["real_outages"] if o["start"] >= c - 1.0
+            and (o["end"] is None or o["end"] > c_done)]
     print(f"{variant} one-way cut at {c:.2f}-{r:.2f}: {real}")
     fwd = [o for o in real if o["link"] == "a1>a2"]
     rev = [o for o in real if o["link"] == "a2>a1"]
     # a2 stops hearing a1 at the cut ...
-    assert len(fwd) == 1 and c - 0.5 <= fwd[0]["start"] <= c + 0.1, (variant, real)
+    assert len(fwd) == 1 and c - 0.5 <= fwd[0]["start"] <= c_done + 0.1, (variant, real)
     # back after the return: a1 retries the silent a2 once per open timeout (0.3 s) +
     # 0.15 s; a generous 4 s bound, this is not the heal test
     assert r <= fwd[0]["end"] <= r + 4.0, (variant, real)

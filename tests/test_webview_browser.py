@@ -177,7 +177,8 @@ def test_a_real_outage_shows_apart_from_emulated_link_loss(fleet, browser):
     page = browser.new_page(viewport={"width": 1400, "height": 900})
     page.goto(url)
     page.wait_for_selector("#vehicles tr[data-vehicle=a1]", timeout=15_000)
-    assert not page.is_visible("#realstate")
+    no_a1 = "() => !document.querySelector('#realstate').textContent.includes('a1>a2')"
+    page.wait_for_function(no_a1, timeout=10_000)  # (a loaded machine may show others)
     t_stop = time.time()
     os.kill(pid, signal.SIGSTOP)
     try:  # a2: silence after 1 s, reported in its next 1 Hz Health
@@ -189,7 +190,7 @@ def test_a_real_outage_shows_apart_from_emulated_link_loss(fleet, browser):
     finally:
         time.sleep(max(0.0, t_stop + OUTAGE_S - time.time()))
         os.kill(pid, signal.SIGCONT)
-    page.wait_for_selector("#realstate", state="hidden", timeout=15_000)  # back
+    page.wait_for_function(no_a1, timeout=15_000)  # back
     page.close()
     shared["t_stop"] = t_stop
 
@@ -212,7 +213,12 @@ def test_the_click_is_a_link_loss_window_in_the_summary(fleet):
     if "t_stop" in shared:
         real = [o for o in summary["real_outages"] if o["link"] == "a1>a2"
                 and abs(t0 + o["start"] - shared["t_stop"]) < 1.0]
-        assert len(real) == 1 and OUTAGE_S - 1.0 < real[0]["length"] < OUTAGE_S + 3.0, \
+        # it ends when a1 is heard again: when the others dial a1 (its port sorts last),
+        # its kernel kept accepting their attempts while it was stopped (one per 0.45 s
+        # each, given up after the 0.3 s open timeout), and its TLS listener seems to
+        # work through that stale backlog first: measured ~4 s after a 5 s stop (none
+        # when a1 dials; docs/reconnect.md "A stopped process"); 7 s bounds it
+        assert len(real) == 1 and OUTAGE_S - 1.0 < real[0]["length"] < OUTAGE_S + 7.0, \
             summary["real_outages"]
     # the base station logged the acks (logging to stderr: what journald keeps)
     log = (run_dir / "logs" / "base.log").read_text()

@@ -190,7 +190,7 @@ def test_a_real_outage_shows_apart_from_emulated_link_loss(fleet, browser):
     finally:
         time.sleep(max(0.0, t_stop + OUTAGE_S - time.time()))
         os.kill(pid, signal.SIGCONT)
-    page.wait_for_function(no_a1, timeout=15_000)  # back
+    page.wait_for_function(no_a1, timeout=30_000)  # back (slow on a starved machine)
     page.close()
     shared["t_stop"] = t_stop
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -56,19 +57,28 @@ def main(argv: list[str] | None = None) -> int:
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.monotonic()
     series: dict[str, list[tuple[float, float]]] = {}
-    while proc.poll() is None:
-        time.sleep(args.every)
+    interrupted = False
+    try:
+        while proc.poll() is None:
+            time.sleep(args.every)
+            try:
+                info = json.loads((run / "fleet.json").read_text())
+            except (OSError, ValueError):
+                continue
+            now = time.monotonic() - t0
+            for name, d in info.get("processes", {}).items():
+                if d.get("pid"):
+                    mb = rss_mb(int(d["pid"]))
+                    if mb is not None:
+                        series.setdefault(f"{name}:{d['pid']}", []).append((now, mb))
+            print(f"\r{now:6.0f} s sampled", end="", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:  # Ctrl-C: stop the fleet, keep what was sampled
+        interrupted = True
+        proc.send_signal(signal.SIGINT)
         try:
-            info = json.loads((run / "fleet.json").read_text())
-        except (OSError, ValueError):
-            continue
-        now = time.monotonic() - t0
-        for name, d in info.get("processes", {}).items():
-            if d.get("pid"):
-                mb = rss_mb(int(d["pid"]))
-                if mb is not None:
-                    series.setdefault(f"{name}:{d['pid']}", []).append((now, mb))
-        print(f"\r{now:6.0f} s sampled", end="", file=sys.stderr, flush=True)
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
     print(file=sys.stderr)
     rows: dict[str, Any] = {}
     for key, s in sorted(series.items()):
@@ -77,12 +87,13 @@ def main(argv: list[str] | None = None) -> int:
                      "samples": len(s), "mb_per_hour": None if slope_per_hour(late) is None
                      else round(slope_per_hour(late), 2)}
     out = {"duration_s": args.duration, "warmup_s": args.warmup, "loopback_exit": proc.returncode,
+           "interrupted": interrupted,
            "processes": rows}
     (run / "soak.json").write_text(json.dumps(out, indent=2))
     print(f"{'process':<16} {'first MB':>9} {'last MB':>8} {'MB/hour':>8}")
     for k, r in rows.items():
         print(f"{k:<16} {r['first_mb']:>9} {r['last_mb']:>8} {r['mb_per_hour']!s:>8}")
-    return 0
+    return 130 if interrupted else 0
 
 
 if __name__ == "__main__":

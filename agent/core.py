@@ -52,7 +52,11 @@ One step ``step(t)``
       applied for ``starved_after_s`` (reason ``"starved"``); passed to ``set_dropout``.
       So a link cut in one direction only (``a1>a2``) puts a2 in dropout, not a1, and
       a cut from one peer is no dropout while another still gets through;
-   b. ``predict(own_pos)`` (motion model + spreading);
+   b. ``predict(own_pos)`` (motion model + spreading); a step that comes at least 1.5
+      periods after the previous one (the loop overran and skipped steps) first
+      predicts once for each missed step, at most ``MAX_CATCH_UP`` (``catch_up_steps``
+      counts them): each filter's step count follows the clock, so eq. (2)'s
+      per-period diffusion and ``pf-fused``'s bearing ages in steps stay right;
    c. ``update_bearing`` with every bearing buffered since the last step, in order
       (positions: the one given with the bearing, else own position when it arrived);
    d. every delivered message for this filter fused in one pass
@@ -97,6 +101,8 @@ from agent.sensor import SimulatedDoa
 _SLACK = 1e-6
 #: Senders remembered for the dropout decision at most (bounded against junk ids).
 _MAX_SENDERS = 1024
+#: most missed steps predicted before a late step (an overrun longer than this loses time)
+MAX_CATCH_UP = 5
 
 EstimatorFactory = Callable[[str, dict, Any, np.random.Generator], Estimator]
 
@@ -227,6 +233,9 @@ class AgentCore:
         self.bearings_unused = 0
         self._t0: float | None = None
         self._index = 0
+        self._last_step_t: float | None = None
+        #: predictions made for steps the loop skipped (step b above)
+        self.catch_up_steps = 0
         if mission is not None:
             self._switch(mission)
 
@@ -234,6 +243,7 @@ class AgentCore:
         """Run ``ap`` from now on: filters and simulated sensor rebuilt (same seeds)."""
         self.applied, self._pending = ap, None
         self._slots, self._by_key = {}, {}
+        self._last_step_t = None
         for fc in ap.filters:
             rng = np.random.default_rng([self.seed, 1, _crc(fc.name)])
             est = self._factory(fc.kind, dict(fc.params), ap.area, rng)
@@ -404,6 +414,15 @@ class AgentCore:
             return "starved"
         return None
 
+    def _missed_steps(self, t: float) -> int:
+        """Steps skipped since the last ready step (0 on time; at most MAX_CATCH_UP)."""
+        assert self.applied is not None
+        last, self._last_step_t = self._last_step_t, t
+        if last is None:
+            return 0
+        periods = (t - last) * self.applied.step_rate_hz
+        return min(MAX_CATCH_UP, max(0, int(round(periods)) - 1))
+
     def step(self, t: float) -> StepOutput:
         """One filter step at ``t`` (see module docstring for the order)."""
         switched = None
@@ -427,6 +446,8 @@ class AgentCore:
             if r is not None:
                 self._bearings.append(self._applied(t, r.bearing, r.sigma, r.relative, True))
         bearings, self._bearings = tuple(self._bearings), []
+        missed = self._missed_steps(t)
+        self.catch_up_steps += missed * len(self._slots)
         if self._pose_stale and bearings:
             self.bearings_unused += len(bearings)
             bearings = ()
@@ -436,7 +457,8 @@ class AgentCore:
             if (reason is not None) != slot.dropout:
                 slot.dropout = reason is not None
                 slot.est.set_dropout(slot.dropout)
-            slot.est.predict(self._pos)
+            for _ in range(missed + 1):
+                slot.est.predict(self._pos)
             for b in bearings:
                 # validated upstream; an estimator refusal leaves the filter untouched
                 with contextlib.suppress(EstimatorInputError):

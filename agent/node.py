@@ -446,6 +446,7 @@ class AgentNode(Process):
         if self.cfg.is_agent:
             c["linkemu.queued"] = self.core.links.queued
             c["bearings.unused_stale_pose"] = self.core.bearings_unused
+            c["steps.caught_up"] = self.core.catch_up_steps  # predictions for skipped steps
         st = self._vehicle.state()
         age = None if st is None else max(0.0, self.clock.monotonic() - st.position_time)
         filters = self.core.filter_health(t_ns / 1e9)

@@ -175,3 +175,27 @@ def test_a_link_lost_in_one_direction_or_from_one_peer_only():
         assert b.on_consensus(t, "a1", "pf", np.zeros((5, 2))).reason == "dropout"
         ob = b.step(t)
     assert not any(f.dropout for f in ob.filters), [f.dropout_reason for f in ob.filters]
+
+
+def test_a_late_step_first_predicts_the_steps_the_loop_skipped():
+    """An overrun loop skips steps; the next step predicts once per missed period (at
+    most MAX_CATCH_UP), so a filter's step count follows the clock (pf-fused turns
+    bearing ages into steps with dt). On time (jitter under half a period) nothing
+    changes."""
+    from agent.core import MAX_CATCH_UP
+
+    core = _core()
+    core.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
+    n = len(core.applied.filters)
+    for t in (0.0, 0.1, 0.2, 0.34):  # 0.14 s: late, but by less than half a period
+        core.step(t)
+    assert core.catch_up_steps == 0
+    est = next(iter(core._slots.values())).est
+    calls = []
+    real_predict = est.predict
+    est.predict = lambda pos: (calls.append(1), real_predict(pos))  # count, then predict
+    core.step(0.64)  # 3 periods after the last step: 2 missed
+    assert core.catch_up_steps == 2 * n
+    assert len(calls) == 3  # the two missed steps and this one
+    core.step(5.0)  # 44 periods: capped
+    assert core.catch_up_steps == (2 + MAX_CATCH_UP) * n

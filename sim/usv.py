@@ -247,6 +247,7 @@ class Autopilot:
         self._loiter: _Loiter | None = None
         self._rng = np.random.default_rng(params.seed)
         self._gps_err = np.zeros(2)
+        self._observed: tuple[tuple[float, ...], Observation] | None = None
         if params.gps_noise_m > 0:
             self._gps_err = self._rng.normal(0.0, params.gps_noise_m, 2)
 
@@ -340,17 +341,24 @@ class Autopilot:
         return None if lo is None else (lo.east, lo.north, lo.radius)
 
     def observe(self) -> Observation:
-        """Reported state (does not change the model)."""
+        """Reported state (does not change the model). Remembered for the state it was
+        made from: a simulator sends several messages per tick from one observation, and
+        the exact lat/lon inverse (``LocalFrame.to_latlon``) was most of its CPU."""
         s, p = self.state, self.params
         e, n = s.east + self._gps_err[0], s.north + self._gps_err[1]
+        key = (s.time_s, e, n, s.heading, s.speed, s.turn_rate, id(self.frame))
+        if self._observed is not None and self._observed[0] == key:
+            return self._observed[1]
         lat, lon = self.frame.to_latlon(e, n)
         ve = s.speed * math.sin(s.heading) + p.current_east
         vn = s.speed * math.cos(s.heading) + p.current_north
-        return Observation(
+        obs = Observation(
             time_s=s.time_s, lat=float(lat), lon=float(lon), east=float(e), north=float(n),
             heading=s.heading, vel_east=ve, vel_north=vn, turn_rate=s.turn_rate,
             fix_type=3, satellites=p.gps_satellites, true_east=s.east, true_north=s.north,
         )
+        self._observed = (key, obs)
+        return obs
 
     # ------------------------------------------------------------------ dynamics
     def step(self, dt: float) -> list[Event]:

@@ -132,3 +132,19 @@ def test_bad_params_and_dt_rejected() -> None:
         UsvParams(loiter_settle_frac=0.9, loiter_return_frac=0.5)
     with pytest.raises(ValueError):
         Autopilot(UsvParams(), FRAME).step(float("nan"))
+
+
+def test_one_observation_per_state_and_a_new_one_when_the_boat_moves():
+    """A simulator sends several messages per tick from one observation; it is made
+    once per state (the lat/lon inverse is the costly part) and never goes stale."""
+    ap = Autopilot(UsvParams(gps_noise_m=0.5, seed=3), FRAME)
+    ap.arm()
+    ap.set_mode(Mode.GUIDED)
+    ap.goto(50.0, 0.0)
+    first = ap.observe()
+    assert ap.observe() is first
+    ap.step(0.5)
+    moved = ap.observe()
+    assert moved is not first and moved.time_s == pytest.approx(0.5)
+    lat, lon = FRAME.to_latlon(moved.east, moved.north)
+    assert (moved.lat, moved.lon) == (lat, lon)

@@ -104,12 +104,16 @@ def test_at_most_one_second_of_records_lost_per_fault(run):
     assert f["0:kill:a1"]["records_lost"] <= EST_PER_S  # the log flushes every 0.5 s
     assert f["3:kill:t"]["records_lost"] <= STATE_PER_S
     assert f["6:kill:base"]["records_lost"] <= 2 * EST_PER_S  # both agents' estimates
-    # a full disk loses what is written while it is full, plus at most one second
-    # ... while it is full and until the next retry (1 s), plus at most one second
+    # a full disk loses what is written while it is full (3 s) and until the next retry
+    # (<= 1 s), plus at most one second: the hole it leaves in a2's log is at most 5 s.
+    # (Measured as the hole, not as records lost / the record rate before the fault: the
+    # rate changes while a2's simulator is killed and the base restarts around it.)
     t_disk = f["4:disk:a2:3"]["time"]
-    times = [r.log_time_ns / 1e9 for r in read_log(rd / "a2.mcap", decode_messages=False)]
-    rate = sum(1 for t in times if t_disk - 3 <= t < t_disk) / 3.0  # records/s just before
-    assert 0 < f["4:disk:a2:3"]["records_lost"] <= rate * (3.0 + 1.0 + 1.0)
+    times = sorted(r.log_time_ns / 1e9 for r in read_log(rd / "a2.mcap",
+                                                          decode_messages=False))
+    near = [t for t in times if t_disk - 2.0 <= t <= t_disk + 10.0]
+    hole = max(b - a for a, b in zip(near, near[1:], strict=False))
+    assert f["4:disk:a2:3"]["records_lost"] > 0 and 2.0 <= hole <= 3.0 + 1.0 + 1.0, hole
     h = _health(rd, "a2")
     assert any("log" in x.status for x in h) and h[-1].status.get("log") is None
     assert h[-1].counters["log.lost"] == f["4:disk:a2:3"]["records_lost"]

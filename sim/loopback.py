@@ -58,6 +58,9 @@ from sim.supervise import RestartPolicy
 
 GRACE_S = 3.0  # SIGTERM -> SIGKILL (for up to 12 processes; 0.25 s more per process beyond)
 STARTUP_S = 1.0  # vehicle sims first, then the vehicle processes, then the base station
+#: the simulators' loop rate: 4x the agents' 5 Hz MAVLink streams (the sim's own default,
+#: 50 Hz, costs 2.5x the CPU for nothing the agents see; 17 of them at K = 16)
+SIM_TICK_HZ = 20.0
 READY_S = 30.0  # at most this long for every vehicle to accept the mission (then run anyway)
 
 
@@ -219,7 +222,8 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
             "vehicle-sim", "--id", v.id, "--mavlink", f"udpout:127.0.0.1:{mav}",
             "--sysid", str(v.sysid), "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}",
             "--heading", f"{v.heading_deg % 360.0:.1f}", "--seed", str(seed + i),
-            "--log-level", "WARNING"), logs / f"sim-{v.id}.log", "vehicle-sim"))
+            "--tick-hz", str(SIM_TICK_HZ), "--log-level", "WARNING"),
+            logs / f"sim-{v.id}.log", "vehicle-sim"))
         # every host lists every endpoint, its own too: one dialler per pair (protocol/dialling.py)
         cfg = agent_config(m, v.id, run_dir, mav, fleet.endpoints[v.id],
                            list(fleet.endpoints.values()), seed + 10 * i, keys)

@@ -260,8 +260,46 @@ def test_one_steps_messages_from_many_senders_are_reprocessed_once():
     assert errs == [None] * 15
     assert batch._applied == single._applied
     # the oldest bearings are 0.5 s old, of step k - 6 (one step of transit): steps
-    # k - 6 .. k reprocessed once
-    assert batch.replayed_steps == 7 < single.replayed_steps
+    # k - 6 .. k reprocessed once; fifteen calls in one step wait for one reprocessing
+    # too (at most one per fuse_every_s), at the next predict
+    assert batch.replayed_steps == 7
+    assert single.replayed_steps == 3  # the first call's (0.1 s old: steps k - 2 .. k)
+    for _ in range(3):
+        single.predict(AGENTS[0])
+    assert single.replayed_steps == 3
+    single.predict(AGENTS[0])  # 4 steps after the first: steps k - 6 .. k + 3 at once
+    assert single.replayed_steps == 3 + 10
+
+
+def test_messages_at_every_step_are_reprocessed_once_per_fuse_every():
+    """Issue 15: from many senders a message lands at almost every step; reprocessing
+    waits so that it runs once per ``fuse_every_s`` (0.4 s: 4 steps), from the oldest
+    bearing filed meanwhile, instead of at every step."""
+    f = make_estimator("pf-fused", {"sigma_deg": 1.5}, AREA, np.random.default_rng(5))
+    for _ in range(30):
+        f.predict(AGENTS[0])
+    assert f.fuse_every == 4
+    done = []
+    for step in range(12):  # one sender's 5 new bearings, 0.1-0.5 s old, every step
+        f.apply_consensus(f"a{1 + step}", _old_batch(0, 5, 0.1 * (1 + step % 5), 30.0))
+        done.append(f.replayed_steps)
+        f.predict(AGENTS[0])
+    # reprocessed at the first message and then every 4th step only
+    assert [j for j in range(1, 12) if done[j] != done[j - 1]] == [4, 8]
+    assert sum(len(v) for v in f._applied.values()) == 12 * 5  # nothing lost, all filed
+    f.predict(AGENTS[0])  # the last 3 steps' bearings come in at the 4th step at latest
+    assert f._due is None
+
+
+def test_one_sender_at_2_hz_never_waits():
+    """A fleet of two (gossip every 5 steps) reprocesses at each message, as before."""
+    f = make_estimator("pf-fused", {"sigma_deg": 1.5}, AREA, np.random.default_rng(6))
+    for i in range(60):
+        if i % 5 == 0 and i > 10:
+            before = f.replayed_steps
+            f.apply_consensus("a2", _old_batch(i, 5, 0.5, 50.0))
+            assert f.replayed_steps > before and f._due is None
+        f.predict(AGENTS[0])
 
 
 def test_a_bad_message_in_a_batch_is_refused_alone():

@@ -30,6 +30,8 @@ all kinds
                                       (eq. (2), r_max); docs/estimators.md, "pf-fused motion"
 ``accel_sigma``    2.0                white-noise acceleration std (m/s^2) of "cv"
 ``velocity_tau``   5.0                velocity damping time (s) of "cv"; 0 = undamped
+``fuse_every_s``   0.4                least time between two reprocessings for received
+                                      bearings (what comes sooner waits; docs/performance.md)
 "bayes" only
 ``fusion``         "product"          "product" (paper) or "channel" (divides out common info)
 ``diffusion``      None               per-step diffusion coefficient a; None -> r_max^2/(54 s^2)
@@ -61,7 +63,8 @@ SPREAD_DEFAULTS: dict[str, Any] = {
     "spread_f": "exp", "spread_lambda0": 50.0, "spread_ends": "pad", "spread_pad": None,
 }
 FUSED_DEFAULTS: dict[str, Any] = {"history_s": 20.0, "bearings_per_msg": None,
-                                  "motion": "cv", "accel_sigma": 2.0, "velocity_tau": 5.0}
+                                  "motion": "cv", "accel_sigma": 2.0, "velocity_tau": 5.0,
+                                  "fuse_every_s": 0.4}
 BAYES_DEFAULTS: dict[str, Any] = {
     "fusion": "product", "diffusion": None, "sparsify_rel": 1e-6, "floor": 1e-300,
 }
@@ -72,7 +75,8 @@ _CHOICES = {
 }
 _INTS = {"M", "M_j", "bearings_per_msg"}
 _POSITIVE = {"sigma_deg", "v_max", "dt", "r_max_factor", "r_max", "tile_side", "M", "M_j",
-             "spread_lambda0", "floor", "history_s", "bearings_per_msg", "accel_sigma"}
+             "spread_lambda0", "floor", "history_s", "bearings_per_msg", "accel_sigma",
+             "fuse_every_s"}
 _NONNEGATIVE = {"spread_pad", "diffusion", "sparsify_rel", "velocity_tau"}
 
 
@@ -167,7 +171,7 @@ def make_estimator(
             resampling=p["resampling"], tile_side=p["tile_side"], history_s=p["history_s"],
             bearings_per_msg=int(p["bearings_per_msg"]), motion=p["motion"],
             accel_sigma=p["accel_sigma"], v_max=p["v_max"],
-            velocity_tau=p["velocity_tau"],
+            velocity_tau=p["velocity_tau"], fuse_every_s=p["fuse_every_s"],
         )
     extra = {k: p[k] for k in SPREAD_DEFAULTS} if kind == "pf-spread" else {}
     return ParticleFilter(

@@ -130,12 +130,14 @@ class FusedParticleFilter:
         accel_sigma: float = 2.0,
         v_max: float = 2.0,
         velocity_tau: float = 5.0,
+        fuse_every_s: float = 0.4,
     ) -> None:
         self.area, self.rng = area, rng
         self.M, self.sigma, self.r_max, self.dt = int(M), float(sigma), float(r_max), float(dt)
         self.resampling, self.tile_side = resampling, float(tile_side)
         self.history = max(2, int(round(history_s / dt)))  # steps of snapshots kept
         self.bearings_per_msg = int(bearings_per_msg)
+        self.fuse_every = max(1, int(round(fuse_every_s / dt)))  # steps between replays
         self._origin = (area.xmin, area.ymin)
         margin = float(np.hypot(area.xmax - area.xmin, area.ymax - area.ymin))
         self._plausible = (np.array([area.xmin - margin, area.ymin - margin]),
@@ -159,6 +161,9 @@ class FusedParticleFilter:
         self._cursor: int | None = None  # resend cycle: continue below this seq
         self._seen: dict[str, dict[int, int]] = {}  # sender -> {seq: step}
         self._dropout = False
+        self._due: int | None = None  # oldest step of filed bearings not yet replayed
+        self._due_now: list[tuple[float, float, float, float]] = []  # ... if it is this one
+        self._fused_at = -(10**9)  # step of the last reprocessing
         self.underflow_recoveries = 0
         self.stale_bearings = 0  # received bearings older than the snapshot window
         self.replayed_steps = 0  # steps reprocessed for out-of-sequence bearings
@@ -210,6 +215,7 @@ class FusedParticleFilter:
     def predict(self, agent_pos: np.ndarray) -> None:
         """One motion step (no spreading); the state at the end of the step is kept."""
         as_point(agent_pos, "agent_pos")
+        self._fuse_if_due(ahead=1)  # what waited comes in before the step it waited for
         self._snaps[self._k % self.history] = self._p
         self._k += 1
         self._move(self._p)
@@ -271,10 +277,16 @@ class FusedParticleFilter:
         """One step's messages in one pass: every new bearing of every message is filed
         at its own step, then the cloud is reprocessed once, from the oldest step any of
         them touches (or, if all are of this step, weighted once by them), so the cost
-        of a step's consensus does not grow with the number of senders (issue 15). One
-        entry per message: None, or the error that refused it (that message only)."""
+        of a step's consensus does not grow with the number of senders (issue 15).
+
+        Reprocessing runs at most once per ``fuse_every`` steps (``fuse_every_s``,
+        0.4 s): what arrives sooner waits, filed, for the next one (at the latest the
+        ``predict`` that ends the wait). At 2 Hz gossip one sender's messages are 5
+        steps apart and nothing waits; from many senders a message lands at almost
+        every step, and each would replay the ~6 steps back to its oldest new bearing,
+        so waiting replays ~10 steps once per 4 instead of ~6 at every step.
+        One entry per message: None, or the error that refused it (that message only)."""
         out: list[EstimatorInputError | None] = []
-        k0: int | None = None
         now: list[tuple[float, float, float, float]] = []
         for sender, payload in messages:
             try:
@@ -285,13 +297,29 @@ class FusedParticleFilter:
                 continue
             out.append(None)
             k = self._file(sender, b, now)
-            if k is not None and k < self._k:
-                k0 = k if k0 is None else min(k0, k)
-        if k0 is not None:
-            self._replay_from(k0)
-        elif now:
-            self._p = self._weigh(self._p, now)
+            if k is not None:
+                self._due = k if self._due is None else min(self._due, k)
+        if self._due == self._k:
+            self._due_now.extend(now)
+        self._fuse_if_due()
         return out
+
+    def _fuse_if_due(self, ahead: int = 0) -> None:
+        """Bring the filed bearings into the cloud if ``fuse_every`` steps have passed
+        since the last time: replay from the oldest step they touch, or (all of this
+        step) weigh the cloud by them."""
+        if self._due is None:
+            return
+        # a bearing near the end of the snapshot window is not kept waiting (its
+        # snapshot would be overwritten)
+        edge = self._due <= self._k - self.history + self.fuse_every + 1
+        if self._k + ahead - self._fused_at < self.fuse_every and not edge:
+            return
+        if self._due < self._k:
+            self._replay_from(self._due)
+        else:
+            self._p = self._weigh(self._p, self._due_now)
+        self._due, self._due_now, self._fused_at = None, [], self._k + ahead
 
     def _file(self, sender: str, b: BearingBatch,
               now: list[tuple[float, float, float, float]]) -> int | None:

@@ -95,6 +95,8 @@ def link_windows(run_dir: Path, agents: list[str], keys: Keys) -> list[tuple[flo
 
 #: real outages listed in the printed table (a starved K = 16 fleet had over a thousand)
 MAX_OUTAGES_PRINTED = 20
+#: more overruns than this share of the steps: the table says the machine did not keep up
+OVERLOADED_SHARE = 0.01
 
 
 def _inside(t: float, windows: list[tuple[float, float]]) -> bool:
@@ -169,6 +171,7 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
                 "dropped_outside_windows": sum(not _inside(t, windows) for t in d),
                 "rejected": est_rej + malformed,
                 "step_overruns": health.step_overruns if health else None,
+                "steps": int(health.counters.get("steps", 0)) if health else None,
             })
     return {
         "run_dir": str(run_dir),
@@ -195,6 +198,25 @@ def _rms(xs: list[float]) -> float | None:
     return math.sqrt(sum(x * x for x in xs) / len(xs)) if xs else None
 
 
+def overrun_line(rows: list[dict[str, Any]]) -> str | None:
+    """"step overruns: N of M steps (a1 n/m, ...)" from each agent's last Health, with a
+    warning when more than :data:`OVERLOADED_SHARE` of the steps started late (a machine
+    too small for the fleet: its estimates are not the filters'); None if there were none."""
+    per: dict[str, tuple[int, int]] = {}
+    for r in rows:
+        if r.get("step_overruns") is not None and r.get("steps") is not None:
+            per[r["agent"]] = (int(r["step_overruns"]), int(r["steps"]))
+    late, steps = sum(o for o, _ in per.values()), sum(n for _, n in per.values())
+    if late == 0:
+        return None
+    text = f"step overruns: {late} of {steps} steps (" + ", ".join(
+        f"{a} {o}/{n}" for a, (o, n) in per.items() if o) + ")"
+    if late > OVERLOADED_SHARE * max(steps, 1):
+        text += (" -- this machine did not keep up with the fleet at the mission's rates: "
+                 "fewer agents, fewer filters or a lower step_hz (docs/performance.md)")
+    return text
+
+
 def table(summary: dict[str, Any]) -> str:
     """The summary as a text table (what loopback prints)."""
     head = ["agent", "filter", "RMSE m", "max m", "RMSE(tiled)", "estimates", "cons.rx",
@@ -215,6 +237,9 @@ def table(summary: dict[str, Any]) -> str:
     if summary.get("link_windows"):
         lines.append("link-loss windows (s from start): " + ", ".join(
             f"{a:.1f}-{'end' if b is None else f'{b:.1f}'}" for a, b in summary["link_windows"]))
+    overruns = overrun_line(summary["rows"])
+    if overruns:
+        lines.append(overruns)
     real = summary.get("real_outages") or []
     if real:
         more = len(real) - MAX_OUTAGES_PRINTED

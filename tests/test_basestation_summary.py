@@ -57,3 +57,22 @@ def test_the_printed_table_lists_at_most_twenty_real_outages():
     text = table({"rows": [], "real_outages": rows})
     assert "a0>a1 0.0-1.5" in text and f"a{MAX_OUTAGES_PRINTED}>a1" not in text
     assert f"... and 7 more (all {MAX_OUTAGES_PRINTED + 7} in summary.json)" in text
+
+
+def test_the_printed_table_says_when_the_machine_did_not_keep_up():
+    """Overruns from each agent's last Health: a few are listed, more than 1 % of the
+    steps also say the machine was too small (a starved K = 16 fleet tracked at 15 m
+    and the table did not say why)."""
+    from basestation.summary import table
+
+    def rows(overruns: int) -> list[dict]:
+        return [{"agent": a, "filter": "pf", "rmse": 1.0, "max_error": 2.0, "rmse_tiled": 1.0,
+                 "estimates": 600, "consensus_received": 100, "consensus_dropped": 0,
+                 "rejected": 0, "step_overruns": o, "steps": 600}
+                for a, o in (("a1", overruns), ("a2", 0))]
+
+    assert "step overruns" not in table({"rows": rows(0)})
+    few = table({"rows": rows(3)})
+    assert "step overruns: 3 of 1200 steps (a1 3/600)" in few and "keep up" not in few
+    many = table({"rows": rows(60)})
+    assert "step overruns: 60 of 1200 steps (a1 60/600) -- this machine did not keep up" in many

@@ -287,8 +287,12 @@ def test_messages_at_every_step_are_reprocessed_once_per_fuse_every():
     # reprocessed at the first message and then every 4th step only
     assert [j for j in range(1, 12) if done[j] != done[j - 1]] == [4, 8]
     assert sum(len(v) for v in f._applied.values()) == 12 * 5  # nothing lost, all filed
-    f.predict(AGENTS[0])  # the last 3 steps' bearings come in at the 4th step at latest
-    assert f._due is None
+    assert f._due is None  # the 4th step's predict brought the last ones in
+    f.apply_consensus("a99", _old_batch(0, 5, 0.3, 30.0))  # right after: it waits ...
+    for _ in range(4):
+        assert f._due is not None
+        f.predict(AGENTS[0])
+    assert f._due is None  # ... at most 4 steps (fuse_every_s), whether or not more come
 
 
 def test_one_sender_at_2_hz_never_waits():

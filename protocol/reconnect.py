@@ -39,6 +39,16 @@ shorter open timeout retries a silent peer sooner but fails a handshake slower t
 (TCP + TLS + Zenoh's own: about 4-5 round trips, so 300 ms tolerates round trips up to
 ~60 ms; raise it at the edge of range where they are longer, at the price of heal time).
 
+**On one machine** (every listen and connect endpoint on loopback: ``pfleet loopback``,
+the benches, the tests) the open timeout is ``LOOPBACK_OPEN_TIMEOUT_MS`` = 5000 instead.
+There no packet vanishes: a peer that is gone refuses the connection at once, so the
+open timeout bounds only a live handshake, and 300 ms failed every handshake of a
+loaded machine over and over (measured: ``pfleet loopback --agents 16`` on a 2-core
+machine, where TLS handshakes wait for a CPU, left the base station linked to 1-2 of
+the 17 vehicles for the whole run; with 3000 ms it linked to all within the start-up).
+A peer that hangs (SIGSTOP) holds an attempt until it resumes or the timeout passes;
+after it resumes the pending attempt completes.
+
 Rule for a config file: a key the file does not set (or sets to Zenoh's own default)
 gets the tuned value; a file that sets another value keeps it.
 """
@@ -56,6 +66,8 @@ LEASE_MS = 3000
 KEEP_ALIVE = 4
 #: one connection attempt at most (ms): ``transport/unicast/open_timeout``
 OPEN_TIMEOUT_MS = 300
+#: ... when every endpoint is on loopback (see the module docstring)
+LOOPBACK_OPEN_TIMEOUT_MS = 5000
 #: round trips of one connection attempt: TCP 1, TLS 1.3 with client certificates ~1.5,
 #: Zenoh's init and open exchanges 2 (what must fit into OPEN_TIMEOUT_MS)
 HANDSHAKE_ROUND_TRIPS = 4.5
@@ -86,11 +98,37 @@ class _Config(Protocol):
     def insert_json5(self, key: str, value: str) -> None: ...
 
 
+def _endpoints(conf: _Config, path: str) -> list[str]:
+    """The endpoint strings at ``path`` for the config's mode (a list, or Zenoh's table
+    of lists per mode: unset listen endpoints are ``tcp/[::]:0`` for a peer)."""
+    v = json.loads(conf.get_json(path))
+    if isinstance(v, dict):
+        v = v.get(json.loads(conf.get_json("mode")) or "peer", [])
+    return [e for e in v if isinstance(e, str)] if isinstance(v, list) else []
+
+
+def on_loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (``proto/host:port[#...]``) is on this machine's loopback."""
+    addr = endpoint.split("#", 1)[0].split("/", 1)[-1]
+    host = addr.rsplit(":", 1)[0].strip("[]")
+    return host == "localhost" or host == "::1" or host.startswith("127.")
+
+
+def all_on_loopback(conf: _Config) -> bool:
+    """True if ``conf`` listens or connects somewhere and only on loopback."""
+    eps = _endpoints(conf, "listen/endpoints") + _endpoints(conf, "connect/endpoints")
+    return bool(eps) and all(on_loopback(e) for e in eps)
+
+
 def apply_reconnect(conf: _Config) -> _Config:
-    """Set the tuned values on a ``zenoh.Config`` where it does not set its own."""
+    """Set the tuned values on a ``zenoh.Config`` where it does not set its own (the
+    open timeout: ``LOOPBACK_OPEN_TIMEOUT_MS`` when every endpoint is on loopback)."""
+    local = all_on_loopback(conf)
     for path, value, default in SETTINGS:
         current = json.loads(conf.get_json(path))
         if current is None or current == default:
+            if local and path == "transport/unicast/open_timeout":
+                value = LOOPBACK_OPEN_TIMEOUT_MS
             conf.insert_json5(path, json.dumps(value))
     return conf
 

@@ -25,7 +25,9 @@ from protocol.reconnect import (
     CONNECT_RETRY,
     KEEP_ALIVE,
     LEASE_MS,
+    LOOPBACK_OPEN_TIMEOUT_MS,
     OPEN_TIMEOUT_MS,
+    on_loopback,
     peer_lost_within_s,
     tuned,
 )
@@ -81,7 +83,8 @@ def test_a_session_opens_with_every_shipped_config(path: Path) -> None:
 
 def test_make_config_tunes_dicts_and_untuned_files_and_keeps_a_files_own(tmp_path) -> None:
     assert tuned(make_config({})) == WANT
-    assert tuned(make_config({"mode": "client", "connect": ["tcp/127.0.0.1:7447"]})) == WANT
+    # a peer connecting to loopback but listening on every interface (its default)
+    assert tuned(make_config({"connect": ["tcp/127.0.0.1:7447"]})) == WANT
     plain = tmp_path / "plain.json5"
     plain.write_text('{ mode: "peer" }')
     assert tuned(make_config(plain)) == WANT
@@ -92,6 +95,24 @@ def test_make_config_tunes_dicts_and_untuned_files_and_keeps_a_files_own(tmp_pat
     assert got["connect/retry"] == {"period_init_ms": 50, "period_max_ms": 100,
                                     "period_increase_factor": 2.0}
     assert got["transport/link/tx/lease"] == 6000
+
+
+def test_on_one_machine_the_open_timeout_bounds_only_a_live_handshake() -> None:
+    """Every endpoint on loopback (loopback fleets, benches, tests): a gone peer refuses
+    at once there, so the open timeout is long enough for a loaded machine's TLS
+    handshakes (300 ms left a K = 16 fleet's base station linked to 1-2 vehicles)."""
+    key = "transport/unicast/open_timeout"
+    local = {"listen": ["tls/127.0.0.1:7447"],
+             "connect": ["tls/127.0.0.1:7448", "tcp/localhost:7449", "tcp/[::1]:7450"]}
+    assert tuned(make_config(local))[key] == LOOPBACK_OPEN_TIMEOUT_MS >= 3000
+    assert tuned(make_config({"mode": "client", "connect": ["tcp/127.0.0.1:7447"]}))[key] \
+        == LOOPBACK_OPEN_TIMEOUT_MS
+    # listening on every interface, or no endpoint at all: the radio's value
+    assert tuned(make_config({"connect": ["tcp/127.0.0.1:7447"]}))[key] == OPEN_TIMEOUT_MS
+    assert tuned(make_config({}))[key] == OPEN_TIMEOUT_MS
+    assert on_loopback("tcp/127.0.0.1:1#iface=lo") and on_loopback("udp/127.1.2.3:9")
+    assert not on_loopback("tcp/10.0.0.1:7447") and not on_loopback("tcp/[::]:0")
+    assert not on_loopback("tcp/0.0.0.0:7447")
 
 
 @pytest.mark.integration

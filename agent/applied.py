@@ -11,7 +11,8 @@ starts with the mission key at fault (the ack the agent sends back names it):
 
 :class:`Applied` carries every setting the core and the shell use, each from one place:
 the filters (name = gossip key, kind, rate, factory parameters), the simulated DoA's
-noise and rate, step / state / health rates, the starvation limit, area and datum.
+noise and rate, step / state / health rates, the starvation limit, the consensus
+neighbours, area and datum.
 :func:`describe` is what Health reports about it.
 """
 
@@ -24,7 +25,14 @@ from typing import Any
 from agent.config import AgentConfig
 from agent.estimators.api import Area
 from agent.geo import LocalFrame
-from agent.mission import Mission, MissionError, estimator_params, from_dict, gossip_hz
+from agent.mission import (
+    Mission,
+    MissionError,
+    consensus_neighbours,
+    estimator_params,
+    from_dict,
+    gossip_hz,
+)
 
 #: Factory parameters Health reports per filter (besides ``kind``), wire names.
 _REPORTED = ("M", "M_j", "r_max", "sigma_deg", "dt", "tile_side", "resampling", "spread_f",
@@ -61,6 +69,8 @@ class Applied:
     state_rate_hz: float
     health_rate_hz: float
     starved_after_s: float
+    #: the agents whose consensus this one fuses (agent.mission.consensus_neighbours)
+    neighbours: tuple[str, ...] = ()
 
     @property
     def area(self) -> Area:
@@ -113,8 +123,10 @@ def applied(cfg: AgentConfig, m: Mission, mission_id: str | None = None,
                      f.subset_size if f.subset_size is not None else a.subset_size,
                      gossip_hz(a, f), estimator_params(a, f))
         for f in a.filters)
+    neighbours = consensus_neighbours(m, vid) if role == "agent" else ()
     return Applied(mission_id or m.name, int(version), m, filters, a.sigma_deg,
-                   a.bearing_hz, a.step_hz, a.state_hz, a.health_hz, a.starved_after_s)
+                   a.bearing_hz, a.step_hz, a.state_hz, a.health_hz, a.starved_after_s,
+                   neighbours)
 
 
 def describe(ap: Applied | None) -> dict[str, Any]:

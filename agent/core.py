@@ -68,8 +68,11 @@ One step ``step(t)``
    f. if gossip is due (every ``1 / gossip_rate_hz`` from ``t0``),
       ``consensus_payload()`` goes into ``FilterOutput.gossip`` to publish.
 
-Consensus on arrival (:meth:`AgentCore.on_consensus`): messages from ourselves or for
-an unknown filter are refused; the rest pass the :class:`~agent.linkemu.LinkEmulator`
+Consensus on arrival (:meth:`AgentCore.on_consensus`): messages from ourselves, from
+an agent that is not one of the mission's consensus neighbours of this one
+(``"not_neighbour"``, :func:`agent.mission.consensus_neighbours`; the shell subscribes
+to the neighbours only, so live this is a second line) or for an unknown filter are
+refused; the rest pass the :class:`~agent.linkemu.LinkEmulator`
 (receiver side, seeded), which delivers (queued for the next step), delays (released
 by a later step) or drops (with the reason: the model's name). The verdict is
 returned so the shell counts and records it.
@@ -116,7 +119,7 @@ class ConsensusVerdict:
     """Fate of one received consensus message."""
 
     accepted: bool  # queued for the next step, or delayed by the emulator
-    reason: str | None = None  # drop reason: "self", "unknown_filter", or a link model name
+    reason: str | None = None  # "self", "not_neighbour", "unknown_filter" or a link model
     delayed_until: float | None = None  # when the emulator delays it
 
 
@@ -363,6 +366,8 @@ class AgentCore:
         """A neighbour's consensus payload for gossip key ``filter_key`` arrived at ``t``."""
         if sender == self.id:
             return ConsensusVerdict(False, "self")
+        if self.applied is not None and sender not in self.applied.neighbours:
+            return ConsensusVerdict(False, "not_neighbour")
         slot = self._by_key.get(filter_key)
         if slot is None:
             return ConsensusVerdict(False, "unknown_filter")

@@ -155,6 +155,8 @@ class AgentNode(Process):
         self._lost_tick = self.clock.time()
         #: vehicle ids of the mission (None until a mission arrives: everyone)
         self._roster: frozenset[str] | None = None
+        self._peer_subs: list[Any] = []  # the subscriptions of _peer_keys
+        self._peer_subscribed: tuple[str, ...] | None = None
         self._pose_stale = False
 
     @property
@@ -271,6 +273,7 @@ class AgentNode(Process):
             self._lost.policy = policy_from(doc)
             self._roster = roster_from(doc)
             self._retime()
+            self._subscribe_peers()
             log.info("running mission %s v%d", ap.mission_id, ap.version)
 
     def _count_link(self, sender: str | None, accepted: bool) -> None:
@@ -476,10 +479,37 @@ class AgentNode(Process):
         for key in k.commands_for(self.id):
             self.mesh.subscribe(key, self.inbox)
         self.mesh.subscribe(k.health(), self.inbox)  # liveness of base and peers
-        if self.cfg.is_agent:
-            self.mesh.subscribe(k.state(), self.inbox)
-            self.mesh.subscribe(k.particles(), self.inbox)
-            self.mesh.subscribe(k.tiles(), self.inbox)
+        self._subscribe_peers()
+
+    def _peer_keys(self) -> tuple[str, ...]:
+        """What an agent hears of other vehicles: before a mission every state and all
+        gossip; under one, the states of its consensus neighbours and of the target and
+        their gossip only (agent.mission.consensus_neighbours), so what a peer costs it
+        to receive does not grow with the fleet beyond ``agents.neighbours``."""
+        k, ap = self.keys, self.core.applied
+        if not self.cfg.is_agent:
+            return ()
+        if ap is None:
+            return (k.state(), k.particles(), k.tiles())
+        out = [k.state(v.id) for v in ap.mission.vehicles if v.role != "agent"]
+        for n in ap.neighbours:
+            out += [k.state(n), k.particles(n), k.tiles(n)]
+        return tuple(out)
+
+    def _subscribe_peers(self) -> None:
+        """(Re)subscribe to :meth:`_peer_keys` if they changed (a mission was applied)."""
+        if self.mesh is None:
+            return
+        keys = self._peer_keys()
+        if keys == self._peer_subscribed:
+            return
+        for sub in self._peer_subs:  # before the new ones: no sample is taken twice
+            self.mesh.undeclare(sub)
+        self._peer_subs = [self.mesh.subscribe(key, self.inbox) for key in keys]
+        self._peer_subscribed = keys
+        if self.core.applied is not None and self.cfg.is_agent:
+            log.info("consensus neighbours: %s", ", ".join(self.core.applied.neighbours)
+                     or "none")
 
     def on_open(self, stack: ExitStack) -> None:
         cfg = self.cfg

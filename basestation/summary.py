@@ -41,9 +41,10 @@ from protocol.peers import SENDER_KINDS, SILENT_AFTER_S, Outage, outages
 from protocol.topics import LOCAL_DROP, local_topic
 
 WARMUP_S = 10.0
-#: Refusals that are no link loss: our own echo, a filter this agent does not run (yet:
-#: before its mission is applied, or after a switch), so not counted as dropped.
-NOT_LINK_DROPS = ("self", "unknown_filter")
+#: Refusals that are no link loss: our own echo, an agent that is not a consensus
+#: neighbour (taken before the mission narrowed the subscriptions), a filter this agent
+#: does not run (yet: before its mission is applied, or after a switch).
+NOT_LINK_DROPS = ("self", "unknown_filter", "not_neighbour")
 WINDOW_SLACK_S = 0.5
 
 

@@ -199,3 +199,21 @@ def test_a_late_step_first_predicts_the_steps_the_loop_skipped():
     assert len(calls) == 3  # the two missed steps and this one
     core.step(5.0)  # 44 periods: capped
     assert core.catch_up_steps == (2 + MAX_CATCH_UP) * n
+
+
+def test_consensus_from_an_agent_that_is_not_a_neighbour_is_refused():
+    """``agents.neighbours = 1``: a1 fuses a2 (80 m) only, not a3 (89 m), and a refused
+    sender does not count as one that offered consensus (the dropout decision)."""
+    m = mission(starts={"a1": (-40.0, 0.0), "a2": (40.0, 0.0), "a3": (0.0, 80.0),
+                        "t": (10.0, 60.0)}, neighbours=1)
+    core = AgentCore(*running("a1", 5, m))
+    assert core.applied.neighbours == ("a2",)
+    core.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
+    core.step(0.0)
+    assert core.on_consensus(0.0, "a3", "pf", np.full((4, 2), 5.0)).reason == "not_neighbour"
+    assert core.on_consensus(0.0, "a2", "pf", np.full((4, 2), 5.0)).accepted
+    o = core.step(0.1)
+    assert o.filters[1].consensus_applied == ("a2",)
+    assert "a3" not in core._offered
+    # the default (5) is every other agent here
+    assert AgentCore(*running("a1", 5, _MISSION)).applied.neighbours == ("a2", "a3")

@@ -313,3 +313,42 @@ def test_loopback_ctrl_c_stops_everything_and_keeps_the_data(tmp_path: Path) -> 
     for a in ("a1", "a2"):
         assert scan_log(run / f"{a}.mcap").complete
     assert all(row["estimates"] > 0 for row in s["rows"])
+
+
+@pytest.mark.integration
+def test_agents_hear_only_their_consensus_neighbours(tmp_path: Path) -> None:
+    """Issue 15: ``agents.neighbours = 1`` on three agents in a line (a1 at 0 m, a2 at
+    50 m, a3 at 75 m): a1 listens to a2, a2 and a3 to each other. Once the mission runs,
+    Zenoh delivers nothing else (the subscriptions name the neighbours: no gossip or
+    state of a non-neighbour reaches the log, let alone the filters), and every filter
+    runs on what its neighbours send."""
+    text = (ROOT / "sim" / "missions" / "mission1.toml").read_text()
+    assert "\nstep_hz = 10.0\n" in text  # in [agents]
+    mission_file = tmp_path / "m.toml"
+    mission_file.write_text(text.replace("\nstep_hz = 10.0\n",
+                                         "\nstep_hz = 10.0\nneighbours = 1\n"))
+    run = tmp_path / "run"
+    p = subprocess.run(
+        [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", str(mission_file),
+         "--agents", "3", "--duration", "25", "--dropout-schedule", "none",
+         "--run-dir", str(run), "--view", "none", "--particles", "1000"],
+        cwd=ROOT, capture_output=True, text=True, timeout=150)
+    assert p.returncode == 0, p.stdout + p.stderr
+    s = json.loads((run / "summary.json").read_text())
+    assert s["outcome"] == "done" and len(s["rows"]) == 12
+    heard = {"a1": {"a2"}, "a2": {"a3"}, "a3": {"a2"}}
+    for a, expected in heard.items():
+        recs = list(read_log(run / f"{a}.mcap"))
+        first = min(r.log_time_ns for r in recs if isinstance(r.message, Estimate))
+        owners = {r.topic.split("/")[1] for r in recs if r.log_time_ns > first + 1e9
+                  and "/filter/" in r.topic and not r.topic.startswith(f"pfleet/{a}/")}
+        assert owners == expected, (a, owners)
+        states = {r.message.vehicle for r in recs if r.log_time_ns > first + 1e9
+                  and isinstance(r.message, VehicleState) and r.message.vehicle != a}
+        assert states == expected | {"t"}, (a, states)
+    for row in s["rows"]:
+        # every filter runs and is fed by its neighbour. No accuracy bound: a2 and a3 hear
+        # only each other, 25 m apart with the target 45 m off, a poor fix (measured: the
+        # grid at ~18 m), and test_loopback_mission1_with_scheduled_dropout bounds K = 2
+        assert row["estimates"] > 100 and math.isfinite(row["rmse"]), row
+        assert row["consensus_received"] > 0 and row["rejected"] == 0, row

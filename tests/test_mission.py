@@ -248,3 +248,35 @@ def test_base_check_names_the_bad_filter_key(tmp_path, capsys) -> None:
     bad.write_text(FILTERS.replace("r_max = 0.3", "r_maxx = 0.3"))
     assert main(["--mission", str(bad), "--check"]) == 2
     assert "agents.filters[0].params.r_maxx: unknown key" in capsys.readouterr().err
+
+
+def test_consensus_neighbours_are_the_nearest_agents_by_start_position() -> None:
+    """``agents.neighbours`` (default 5) nearest by start, ties by id; the shipped
+    missions (at most six agents) stay a full mesh, as the paper's."""
+    import sim.missions
+    from agent.layout import with_agents
+    from agent.mission import DEFAULT_NEIGHBOURS, consensus_neighbours
+
+    assert DEFAULT_NEIGHBOURS == 5
+    for n in (1, 2, 3, 4):
+        m = sim.missions.load(n)
+        for v in m.agents:
+            assert set(consensus_neighbours(m, v.id)) == {a.id for a in m.agents} - {v.id}
+    m = with_agents(sim.missions.load(1), 16)  # a line at 25 m spacing
+    start = {v.id: v.start for v in m.agents}
+    for v in m.agents:
+        nb = consensus_neighbours(m, v.id)
+        d = {a: math.dist(start[a], v.start) for a in start if a != v.id}
+        assert len(nb) == 5 and v.id not in nb
+        assert [d[a] for a in nb] == sorted(d[a] for a in nb)  # nearest first
+        assert max(d[a] for a in nb) <= min(d[a] for a in d if a not in nb)
+    # on the line a1 (0 m) is between a4 (-25) and a2 (50), a6 (-50) ties with a2: by id
+    assert consensus_neighbours(m, "a1")[:3] == ("a4", "a2", "a6")
+    text = BASE.replace("[vehicles.a1]", "[agents]\nneighbours = 1\n[vehicles.a1]")
+    m1 = parse(text.replace("[vehicles.t]", '[vehicles.a3]\nrole = "agent"\n'
+                                             "start = [60.0, 0.0]\n[vehicles.t]"))
+    assert [consensus_neighbours(m1, a) for a in ("a1", "a2", "a3")] == [
+        ("a2",), ("a3",), ("a2",)]  # directed: a1 listens to a2, nobody to a1
+    assert from_dict(to_document(m1)) == m1 and m1.agent.neighbours == 1
+    assert _err(text.replace("neighbours = 1", "neighbours = 0")).startswith(
+        "agents.neighbours: expected integer in [1, 15]")

@@ -482,18 +482,19 @@ class AgentNode(Process):
         self._subscribe_peers()
 
     def _peer_keys(self) -> tuple[str, ...]:
-        """What an agent hears of other vehicles: before a mission every state and all
-        gossip; under one, the states of its consensus neighbours and of the target and
-        their gossip only (agent.mission.consensus_neighbours), so what a peer costs it
-        to receive does not grow with the fleet beyond ``agents.neighbours``."""
+        """What an agent hears of other vehicles: every state (5 Hz: who it really hears,
+        protocol/peers.py, and the target's truth); before a mission all gossip, under
+        one its consensus neighbours' only (agent.mission.consensus_neighbours), so the
+        gossip it receives and fuses does not grow with the fleet beyond
+        ``agents.neighbours``."""
         k, ap = self.keys, self.core.applied
         if not self.cfg.is_agent:
             return ()
         if ap is None:
             return (k.state(), k.particles(), k.tiles())
-        out = [k.state(v.id) for v in ap.mission.vehicles if v.role != "agent"]
+        out = [k.state()]
         for n in ap.neighbours:
-            out += [k.state(n), k.particles(n), k.tiles(n)]
+            out += [k.particles(n), k.tiles(n)]
         return tuple(out)
 
     def _subscribe_peers(self) -> None:

@@ -319,9 +319,9 @@ def test_loopback_ctrl_c_stops_everything_and_keeps_the_data(tmp_path: Path) -> 
 def test_agents_hear_only_their_consensus_neighbours(tmp_path: Path) -> None:
     """Issue 15: ``agents.neighbours = 1`` on three agents in a line (a1 at 0 m, a2 at
     50 m, a3 at 75 m): a1 listens to a2, a2 and a3 to each other. Once the mission runs,
-    Zenoh delivers nothing else (the subscriptions name the neighbours: no gossip or
-    state of a non-neighbour reaches the log, let alone the filters), and every filter
-    runs on what its neighbours send."""
+    Zenoh delivers no other gossip (the subscriptions name the neighbours: no gossip of
+    a non-neighbour reaches the log, let alone the filters), every state still arrives,
+    and every filter runs on what its neighbours send."""
     text = (ROOT / "sim" / "missions" / "mission1.toml").read_text()
     assert "\nstep_hz = 10.0\n" in text  # in [agents]
     mission_file = tmp_path / "m.toml"
@@ -343,9 +343,10 @@ def test_agents_hear_only_their_consensus_neighbours(tmp_path: Path) -> None:
         owners = {r.topic.split("/")[1] for r in recs if r.log_time_ns > first + 1e9
                   and "/filter/" in r.topic and not r.topic.startswith(f"pfleet/{a}/")}
         assert owners == expected, (a, owners)
+        # ... while every vehicle's state still arrives (who it really hears)
         states = {r.message.vehicle for r in recs if r.log_time_ns > first + 1e9
                   and isinstance(r.message, VehicleState) and r.message.vehicle != a}
-        assert states == expected | {"t"}, (a, states)
+        assert states == {"a1", "a2", "a3", "t"} - {a}, (a, states)
     for row in s["rows"]:
         # every filter runs and is fed by its neighbour. No accuracy bound: a2 and a3 hear
         # only each other, 25 m apart with the target 45 m off, a poor fix (measured: the

@@ -44,10 +44,6 @@ MAX_AGENTS = 16  # pfleet loopback runs up to 16 on one 2-core machine (docs/per
 #: ``[agents]`` keys besides ``filters`` (one name per setting; see docs/missions.md).
 AGENT_KEYS = ("step_hz", "gossip_hz", "subset_size", "sigma_deg", "bearing_hz", "state_hz",
               "health_hz", "starved_after_s", "neighbours")
-#: Agents whose consensus each agent fuses (its nearest by start position). 5: every
-#: peer in the shipped missions (at most six agents, as the paper's), a bounded fan-in
-#: beyond (docs/missions.md "Consensus neighbours", docs/performance.md).
-DEFAULT_NEIGHBOURS = 5
 #: Stated once, in the estimator factory: bearing noise, particle count, subset size.
 DEFAULT_SIGMA_DEG = float(COMMON_DEFAULTS["sigma_deg"])
 DEFAULT_PARTICLES = int(PF_DEFAULTS["M"])
@@ -131,7 +127,8 @@ class AgentParams:
     state_hz: float = 5.0
     health_hz: float = 1.0
     starved_after_s: float = 2.0
-    neighbours: int = DEFAULT_NEIGHBOURS  # consensus fan-in (consensus_neighbours)
+    #: consensus fan-in: the nearest this many agents (None: every agent, a full mesh)
+    neighbours: int | None = None
 
 
 @dataclass(frozen=True)
@@ -563,7 +560,7 @@ def _agent_params(t: _At) -> AgentParams:
         health_hz=_opt_num(t, "health_hz", 1.0, lo=0.01, hi=10.0),
         starved_after_s=_opt_num(t, "starved_after_s", 2.0, lo=0.0, lo_open=True),
         neighbours=(nb_t.integer(lo=1, hi=MAX_AGENTS - 1) if (nb_t := t.get("neighbours"))
-                    is not None else DEFAULT_NEIGHBOURS),
+                    is not None else None),
     )
     ft = t.get("filters")
     if ft is None:
@@ -620,21 +617,22 @@ def estimator_params(agent: AgentParams, f: FilterSpec) -> dict[str, Any]:
 
 
 def consensus_neighbours(m: Mission, agent_id: str) -> tuple[str, ...]:
-    """The agents whose consensus ``agent_id`` fuses: its ``agents.neighbours`` nearest
-    by start position (ties by id), nearest first.
+    """The agents whose consensus ``agent_id`` fuses, nearest first by start position
+    (ties by id): every other agent, or its ``agents.neighbours`` nearest if set.
 
     The paper's agents exchange with their neighbours on a communication graph (Sec.
     II); the mission fixes that graph, so every agent (and a replay) derives the same
-    one from the same document. It is directed: an agent listens to its nearest, which
-    bounds what it receives whatever the fleet's size (issue 15); on a line, as in the
-    default layout, it is symmetric. It does not follow the vehicles' motion. A fleet of
-    at most ``neighbours + 1`` agents is a full mesh (every shipped mission).
+    one from the same document. Unset (the default) it is the full mesh of the paper's
+    experiments. Set, it is directed (an agent listens to its nearest, which bounds what
+    it receives and fuses whatever the fleet's size; on a line, as in the default
+    layout, it is symmetric) and does not follow the vehicles' motion. It costs the
+    agents far from the others accuracy (docs/missions.md "Consensus neighbours").
     """
     me = m.vehicle(agent_id)
     others = [v for v in m.agents if v.id != agent_id]
     others.sort(key=lambda v: (math.hypot(v.start[0] - me.start[0], v.start[1] - me.start[1]),
                                v.id))
-    return tuple(v.id for v in others[:m.agent.neighbours])
+    return tuple(v.id for v in others[:m.agent.neighbours])  # [:None]: all
 
 
 def gossip_hz(agent: AgentParams, f: FilterSpec) -> float:
@@ -756,7 +754,7 @@ def to_document(m: Mission) -> dict[str, Any]:
             "step_hz": a.step_hz, "gossip_hz": a.gossip_hz, "subset_size": a.subset_size,
             "sigma_deg": a.sigma_deg, "bearing_hz": a.bearing_hz, "state_hz": a.state_hz,
             "health_hz": a.health_hz, "starved_after_s": a.starved_after_s,
-            "neighbours": a.neighbours,
+            **({} if a.neighbours is None else {"neighbours": a.neighbours}),
             "filters": [_filter_doc(f) for f in a.filters],
         },
         "vehicles": {

@@ -483,14 +483,14 @@ class AgentNode(Process):
 
     def _peer_keys(self) -> tuple[str, ...]:
         """What an agent hears of other vehicles: every state (5 Hz: who it really hears,
-        protocol/peers.py, and the target's truth); before a mission all gossip, under
-        one its consensus neighbours' only (agent.mission.consensus_neighbours), so the
-        gossip it receives and fuses does not grow with the fleet beyond
-        ``agents.neighbours``."""
+        protocol/peers.py, and the target's truth) and all gossip; under a mission that
+        sets ``agents.neighbours``, the gossip of its consensus neighbours only
+        (agent.mission.consensus_neighbours), so what it receives and fuses does not
+        grow with the fleet beyond them."""
         k, ap = self.keys, self.core.applied
         if not self.cfg.is_agent:
             return ()
-        if ap is None:
+        if ap is None or ap.mission.agent.neighbours is None:
             return (k.state(), k.particles(), k.tiles())
         out = [k.state()]
         for n in ap.neighbours:
@@ -509,8 +509,7 @@ class AgentNode(Process):
         self._peer_subs = [self.mesh.subscribe(key, self.inbox) for key in keys]
         self._peer_subscribed = keys
         if self.core.applied is not None and self.cfg.is_agent:
-            log.info("consensus neighbours: %s", ", ".join(self.core.applied.neighbours)
-                     or "none")
+            log.info("gossip from: %s", ", ".join(self.core.applied.neighbours) or "nobody")
 
     def on_open(self, stack: ExitStack) -> None:
         cfg = self.cfg

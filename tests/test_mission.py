@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -251,18 +252,22 @@ def test_base_check_names_the_bad_filter_key(tmp_path, capsys) -> None:
 
 
 def test_consensus_neighbours_are_the_nearest_agents_by_start_position() -> None:
-    """``agents.neighbours`` (default 5) nearest by start, ties by id; the shipped
-    missions (at most six agents) stay a full mesh, as the paper's."""
+    """Unset (the shipped missions): every other agent, a full mesh as the paper's;
+    ``agents.neighbours = N``: the N nearest by start, ties by id."""
     import sim.missions
     from agent.layout import with_agents
-    from agent.mission import DEFAULT_NEIGHBOURS, consensus_neighbours
+    from agent.mission import consensus_neighbours
 
-    assert DEFAULT_NEIGHBOURS == 5
     for n in (1, 2, 3, 4):
         m = sim.missions.load(n)
+        assert m.agent.neighbours is None
         for v in m.agents:
             assert set(consensus_neighbours(m, v.id)) == {a.id for a in m.agents} - {v.id}
     m = with_agents(sim.missions.load(1), 16)  # a line at 25 m spacing
+    assert len(consensus_neighbours(m, "a1")) == 15
+    assert "neighbours" not in to_document(m)["agents"]  # the document is as before
+    m = dataclasses.replace(m, agent=dataclasses.replace(m.agent, neighbours=5))
+    assert from_dict(to_document(m)) == m
     start = {v.id: v.start for v in m.agents}
     for v in m.agents:
         nb = consensus_neighbours(m, v.id)

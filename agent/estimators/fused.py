@@ -47,8 +47,8 @@ Each bearing costs 24 bytes on the wire (protocol/README.md); the default 30 kee
 the message under ``pf``'s ParticleSubset of 100 particles.
 
 Limits: bearings are not relayed (an agent fuses those of the agents it hears, its
-mission's consensus neighbours: every agent of the shipped missions, a full mesh as in
-the paper's tests); a sender that restarts numbers from 0
+mission's consensus neighbours: by default every agent, a full mesh as in the paper's
+tests); a sender that restarts numbers from 0
 again and its first ``history_s`` of bearings are taken for duplicates.
 """
 

@@ -23,7 +23,10 @@ every process of the fleet from ``/proc``:
 
 Prints a markdown table per K and the curve; writes ``OUT/bench_fleet.json`` (also to
 stdout with ``--json``) and, with ``--figure``, a PNG of the curve. Numbers depend on
-what else the machine runs (the load average is recorded); nothing asserts on them.
+what else the machine runs: the load average is recorded, and so is the CPU time a
+hypervisor gave other guests during the window ("CPU stolen", % of a core, from
+``/proc/stat``: a virtual machine's 2 cores are less than 2 cores when it is high);
+nothing asserts on them.
 """
 
 from __future__ import annotations
@@ -57,6 +60,16 @@ def cpu_ticks(pid: int) -> int | None:
     except OSError:
         return None
     return int(fields[11]) + int(fields[12])  # fields 14 and 15 of stat(5)
+
+
+def steal_ticks() -> int | None:
+    """CPU time the hypervisor gave other guests, all CPUs, in clock ticks (the 8th
+    value of ``/proc/stat``'s ``cpu`` line; None where there is none)."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def rss_kib(pid: int) -> int | None:
@@ -138,11 +151,15 @@ def bench(k: int, duration: float, warmup: float, out: Path,
     pids = _pids(run)
     t_a = time.time()
     a = {n: cpu_ticks(pid) for n, (pid, _) in pids.items()}
+    steal_a = steal_ticks()
     window = max(5.0, duration - (t_a - t_ready) - 3.0)
     time.sleep(window)
     t_b = time.time()
     b = {n: cpu_ticks(pid) for n, (pid, _) in pids.items()}
+    steal_b = steal_ticks()
     load = os.getloadavg()[0]
+    steal = None if steal_a is None or steal_b is None else \
+        100.0 * (steal_b - steal_a) / CLK_TCK / (t_b - t_a)
     rss = {n: rss_kib(pid) for n, (pid, _) in pids.items()}
     try:
         stdout, stderr = proc.communicate(timeout=duration + 60)
@@ -171,7 +188,7 @@ def bench(k: int, duration: float, warmup: float, out: Path,
         else {}
     return {"k": k, "processes_expected": n_expected, "processes": len(pids),
             "window_s": t_b - t_a, "startup_s": t_ready - t_launch,
-            "exit": proc.returncode, "load_avg": load,
+            "exit": proc.returncode, "load_avg": load, "steal_pct": steal,
             "particles": summary.get("particles"),
             "rows": rows, "rmse": {f"{r['agent']}/{r['filter']}": r["rmse"]
                                    for r in summary.get("rows", [])},
@@ -179,6 +196,8 @@ def bench(k: int, duration: float, warmup: float, out: Path,
 
 
 KINDS = ("agent", "base", "target", "vehicle-sim")
+#: the worst-RMSE column, in this order (a filter the mission does not run shows "-")
+FILTERS = ("pf", "pf-spread", "bayes", "pf-fused")
 
 
 def aggregate(res: dict[str, Any]) -> dict[str, Any]:
@@ -214,7 +233,7 @@ def aggregate(res: dict[str, Any]) -> dict[str, Any]:
         "consensus_in_per_s_per_agent": sum(rates) / len(rates) if rates else None,
         "rmse_worst": worst, "processes": res["processes"],
         "processes_expected": res["processes_expected"], "exit": res["exit"],
-        "load_avg": res.get("load_avg"),
+        "load_avg": res.get("load_avg"), "steal_pct": res.get("steal_pct"),
     }
 
 
@@ -225,8 +244,9 @@ def curve_table(points: list[dict[str, Any]]) -> str:
 
     lines = ["| K | agent CPU % (each) | base CPU % | sims CPU % (total) | fleet CPU % | "
              "fleet RSS MiB | agent RSS MiB (each) | overruns / steps | consensus in /s "
-             "per agent | worst RMSE pf / pf-spread / bayes m | load avg |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "per agent | worst RMSE pf / pf-spread / bayes / pf-fused m | load avg | "
+             "CPU stolen % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in points:
         k = p["kinds"]
         rm = p["rmse_worst"]
@@ -236,8 +256,8 @@ def curve_table(points: list[dict[str, Any]]) -> str:
             f"{f(p['rss_mib_total'], '{:.0f}')} | {f(k['agent']['rss_mib_mean'], '{:.0f}')} | "
             f"{p['step_overruns']} / {p['steps']} | "
             f"{f(p['consensus_in_per_s_per_agent'])} | "
-            f"{' / '.join(f(rm.get(x), '{:.2f}') for x in ('pf', 'pf-spread', 'bayes'))} | "
-            f"{f(p['load_avg'], '{:.1f}')} |")
+            f"{' / '.join(f(rm.get(x), '{:.2f}') for x in FILTERS)} | "
+            f"{f(p['load_avg'], '{:.1f}')} | {f(p.get('steal_pct'))} |")
     return "\n".join(lines)
 
 

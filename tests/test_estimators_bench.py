@@ -67,7 +67,7 @@ def _fake_run(k: int) -> dict:
               "rss_mib": None, "step_overruns": None, "steps": None,
               "consensus_in_per_s": None}]
     return {"k": k, "rows": rows, "processes": k + 2, "processes_expected": 2 * k + 3,
-            "exit": 0, "load_avg": 1.5,
+            "exit": 0, "load_avg": 1.5, "steal_pct": 7.25,
             "rmse": {"a0/pf": 1.0, "a1/pf": 2.5, "a0/bayes": 3.0, "a1/bayes": None}}
 
 
@@ -106,6 +106,8 @@ def test_bench_fleet_curve_from_runs(tmp_path):
     points = [p, bench_fleet.aggregate(_fake_run(4))]
     table = bench_fleet.curve_table(points)
     assert table.count("\n") == 3 and "| 4 |" in table
+    assert "| 2.50 / - / 3.00 / - | 1.5 | 7.2 |" in table  # worst RMSE, load, steal
+    assert bench_fleet.steal_ticks() is None or bench_fleet.steal_ticks() >= 0
     bench_fleet.figure(points, tmp_path / "f.png")
     assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
 

@@ -55,10 +55,14 @@ def constant_velocity(states: np.ndarray, dt: float, accel_sigma: float, v_max: 
     ft = states.dtype.type
     a = rng.standard_normal((states.shape[0], 2), dtype=states.dtype)
     a *= ft(accel_sigma)
-    states[:, :2] += states[:, 2:] * ft(dt) + a * ft(0.5 * dt * dt)
-    if damping != 1.0:
-        states[:, 2:] *= ft(damping)
-    states[:, 2:] += a * ft(dt)
+    # one axis at a time: numpy loops over an (M, 2) column slice of the (M, 4) array
+    # row by row (~15x slower than a 1-D pass); the arithmetic is the same per element
+    for i in (0, 1):
+        x, v, ai = states[:, i], states[:, 2 + i], a[:, i]
+        x += v * ft(dt) + ai * ft(0.5 * dt * dt)
+        if damping != 1.0:
+            v *= ft(damping)
+        v += ai * ft(dt)
     speed = np.hypot(states[:, 2], states[:, 3])
     fast = speed > v_max
     if fast.any():

@@ -12,7 +12,8 @@ topic                                  message             core call
                                                            (every step, from the autopilot)
 ``P/{other}/state``                    VehicleState        ``on_peer_state`` (+
                                                            ``on_target_truth`` if role
-                                                           ``target``)
+                                                           ``target``); none if the
+                                                           sender marks it ``stale``
 ``P/{other}/filter/{f}/particles``     ParticleSubset      ``on_consensus(t, other, f, xy)``
                                                            (pf-fused: a BearingBatch)
 ``P/{other}/filter/{f}/tiles``         TileMessage         ``on_consensus(t, other, f,
@@ -83,7 +84,7 @@ __all__ = ["LOCAL_BEARING", "LOCAL_DROP", "LOCAL_DROPOUT", "LOCAL_MISSION",
 class Fed:
     """What feeding one message did."""
 
-    kind: str  # "peer_state", "truth", "consensus", "link", "ignored"
+    kind: str  # "peer_state", "truth", "stale_state", "consensus", "link", "ignored"
     verdict: ConsensusVerdict | None = None
     filter: str | None = None
     sender: str | None = None
@@ -112,6 +113,11 @@ def feed(core: AgentCore, keys: Keys, key: str, msg: Message, t: float) -> Fed:
         pos = np.array([msg.east, msg.north])
         if msg.vehicle == me:
             return Fed("ignored")  # our own publication echoed back: own state is local
+        if msg.stale:  # its own autopilot data is old or not there yet: no position to use
+            # (a target starting up published east/north 0, 0 before its frame was known,
+            # stale; taken as truth, it gave a simulated bearing 180 degrees off, which
+            # stranded pf-fused ~30 m away for 25 s)
+            return Fed("stale_state", sender=msg.vehicle)
         core.on_peer_state(t, msg.vehicle, pos)
         if msg.role == "target":
             core.on_target_truth(t, pos)

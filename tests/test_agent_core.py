@@ -217,3 +217,26 @@ def test_consensus_from_an_agent_that_is_not_a_neighbour_is_refused():
     assert "a3" not in core._offered
     # unset (the default): every other agent, nearest first
     assert AgentCore(*running("a1", 5, _MISSION)).applied.neighbours == ("a2", "a3")
+
+
+def test_a_stale_target_state_is_no_ground_truth():
+    """A target starting up published east/north 0, 0 (no frame yet) marked stale; fed
+    as truth it gave a simulated bearing 180 degrees off that stranded pf-fused ~30 m
+    away for 25 s (a loaded CI run). Stale states move nothing; a fresh one does."""
+    from agent.feed import feed
+    from protocol import VehicleState
+    from protocol.keys import Keys
+
+    core, keys = _core(), Keys("pfleet")
+    core.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
+
+    def target(t: float, east: float, north: float, stale: bool) -> str:
+        msg = VehicleState("t", "target", t, east, north, 41.7, -71.3, 0.0, stale=stale)
+        return feed(core, keys, keys.state("t"), msg, t).kind
+
+    assert target(0.0, 0.0, 0.0, stale=True) == "stale_state"
+    assert [o.bearings for o in (core.step(0.0), core.step(0.1))] == [(), ()]  # no truth
+    assert target(0.15, 10.0, 60.0, stale=False) == "truth"
+    bearings = [b for k in range(2, 6) for b in core.step(0.1 * k).bearings]
+    want = np.arctan2(60.0, 50.0)  # from (-40, 0) to (10, 60), east-counterclockwise
+    assert bearings and all(abs(b.bearing - want) < np.radians(10) for b in bearings)

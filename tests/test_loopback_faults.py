@@ -56,6 +56,10 @@ def run(tmp_path_factory) -> tuple[Path, dict, subprocess.CompletedProcess]:
         [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", str(mission),
          "--duration", "19", "--run-dir", str(rd), "--view", "none", "--seed", "4",
          "--dropout-schedule", "none", "--faults", FAULTS,
+         # no web view: its base station restarts three times, and a fleet of a test
+         # running beside this one may take the default port while it is down (the
+         # restarted base station then cannot bind the address it was given and exits)
+         "--web", "off",
          "--insecure"],  # the flood joins as an outsider: plain TCP (TLS keeps it out)
         cwd=ROOT, capture_output=True, text=True, timeout=150)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -156,7 +160,9 @@ def test_silence_of_base_and_peers_makes_the_vehicle_hold_then_resume(run):
     rd, s, _p = run
     t_fault = _faults(s)["12:stop:a2:5"]["time"]
     events = [r.log_time_ns / 1e9 for r in read_log(rd / "a1.mcap", ["local/a1/lost_link"])]
-    assert len(events) == 1 and 3.0 <= events[0] - t_fault <= 5.5
+    # 3 s after the last message heard, which may precede the fault by a 5 Hz state
+    # period (0.2 s) plus the scheduler's jitter (measured once: 2.97 s)
+    assert len(events) == 1 and 2.7 <= events[0] - t_fault <= 5.5
     # its own record of its Health (the base station was hung meanwhile)
     assert any("links" in h.status for h in _health(rd, "a1", "a1"))
 

@@ -65,7 +65,8 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
     run = tmp_path / "run"
     p = subprocess.Popen(
         [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", "1", "--duration", "15",
-         "--sensor", "krakensdr", "--run-dir", str(run), "--seed", "3", "--view", "plain"],
+         "--sensor", "krakensdr", "--run-dir", str(run), "--seed", "3", "--view", "plain",
+         "--web", "off"],  # (not under test; the default port stays free for the others)
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 30

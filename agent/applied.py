@@ -69,8 +69,9 @@ class Applied:
     state_rate_hz: float
     health_rate_hz: float
     starved_after_s: float
-    #: the agents whose consensus this one fuses (agent.mission.consensus_neighbours)
-    neighbours: tuple[str, ...] = ()
+    #: the only agents whose consensus this one fuses (agent.mission.consensus_neighbours)
+    #: when the mission sets ``agents.neighbours``; None: anyone
+    neighbours: tuple[str, ...] | None = None
 
     @property
     def area(self) -> Area:
@@ -123,7 +124,8 @@ def applied(cfg: AgentConfig, m: Mission, mission_id: str | None = None,
                      f.subset_size if f.subset_size is not None else a.subset_size,
                      gossip_hz(a, f), estimator_params(a, f))
         for f in a.filters)
-    neighbours = consensus_neighbours(m, vid) if role == "agent" else ()
+    neighbours = consensus_neighbours(m, vid) \
+        if role == "agent" and a.neighbours is not None else None
     return Applied(mission_id or m.name, int(version), m, filters, a.sigma_deg,
                    a.bearing_hz, a.step_hz, a.state_hz, a.health_hz, a.starved_after_s,
                    neighbours)

@@ -69,10 +69,10 @@ One step ``step(t)``
       ``consensus_payload()`` goes into ``FilterOutput.gossip`` to publish.
 
 Consensus on arrival (:meth:`AgentCore.on_consensus`): messages from ourselves, from
-an agent that is not one of the mission's consensus neighbours of this one
-(``"not_neighbour"``, :func:`agent.mission.consensus_neighbours`; the shell subscribes
-to the neighbours only, so live this is a second line) or for an unknown filter are
-refused; the rest pass the :class:`~agent.linkemu.LinkEmulator`
+an agent that is not one of this one's consensus neighbours when the mission sets
+``agents.neighbours`` (``"not_neighbour"``, :func:`agent.mission.consensus_neighbours`;
+the shell then subscribes to the neighbours only, so live this is a second line) or
+for an unknown filter are refused; the rest pass the :class:`~agent.linkemu.LinkEmulator`
 (receiver side, seeded), which delivers (queued for the next step), delays (released
 by a later step) or drops (with the reason: the model's name). The verdict is
 returned so the shell counts and records it.
@@ -366,7 +366,8 @@ class AgentCore:
         """A neighbour's consensus payload for gossip key ``filter_key`` arrived at ``t``."""
         if sender == self.id:
             return ConsensusVerdict(False, "self")
-        if self.applied is not None and sender not in self.applied.neighbours:
+        nb = None if self.applied is None else self.applied.neighbours
+        if nb is not None and sender not in nb:
             return ConsensusVerdict(False, "not_neighbour")
         slot = self._by_key.get(filter_key)
         if slot is None:

@@ -490,7 +490,7 @@ class AgentNode(Process):
         k, ap = self.keys, self.core.applied
         if not self.cfg.is_agent:
             return ()
-        if ap is None or ap.mission.agent.neighbours is None:
+        if ap is None or ap.neighbours is None:
             return (k.state(), k.particles(), k.tiles())
         out = [k.state()]
         for n in ap.neighbours:
@@ -508,8 +508,9 @@ class AgentNode(Process):
             self.mesh.undeclare(sub)
         self._peer_subs = [self.mesh.subscribe(key, self.inbox) for key in keys]
         self._peer_subscribed = keys
-        if self.core.applied is not None and self.cfg.is_agent:
-            log.info("gossip from: %s", ", ".join(self.core.applied.neighbours) or "nobody")
+        nb = None if self.core.applied is None else self.core.applied.neighbours
+        if nb is not None and self.cfg.is_agent:
+            log.info("gossip from: %s", ", ".join(nb) or "nobody")
 
     def on_open(self, stack: ExitStack) -> None:
         cfg = self.cfg

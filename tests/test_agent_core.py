@@ -215,8 +215,8 @@ def test_consensus_from_an_agent_that_is_not_a_neighbour_is_refused():
     o = core.step(0.1)
     assert o.filters[1].consensus_applied == ("a2",)
     assert "a3" not in core._offered
-    # unset (the default): every other agent, nearest first
-    assert AgentCore(*running("a1", 5, _MISSION)).applied.neighbours == ("a2", "a3")
+    # unset (the default): anyone (the shell's roster refuses ids outside the mission)
+    assert AgentCore(*running("a1", 5, _MISSION)).applied.neighbours is None
 
 
 def test_a_stale_target_state_is_no_ground_truth():

@@ -95,8 +95,10 @@ class Fleet:
 
 
 def _port_free(host: str, port: int) -> bool:
-    """Whether ``host:port`` (TCP) can be bound right now."""
+    """Whether ``host:port`` (TCP) can be bound right now by a server (SO_REUSEADDR, as
+    the web view's: a port a stopped server left in TIME_WAIT counts as free)."""
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError:
@@ -271,10 +273,27 @@ def _child_env(p: Proc, restart: bool) -> dict[str, str]:
     return env
 
 
+def move_taken_web_port(p: Proc) -> str | None:
+    """Before a restart of the base station: if another program took its web port
+    while it was down (a second fleet on the host), give it a free one, since an address
+    given explicitly must bind or the base station exits. The new URL, or None."""
+    if p.kind != "base" or "--web" not in p.argv[:-1]:
+        return None
+    i = p.argv.index("--web") + 1
+    web = parse_web(p.argv[i])
+    if web is None or _port_free(*web):
+        return None
+    p.argv[i] = f"{web[0]}:{free_port(host=web[0])}"
+    return f"http://{p.argv[i]}/"
+
+
 def start(p: Proc) -> None:
     """Start one child in its own process group, output to its log (or the terminal;
     a restart appends to the log)."""
     restart = p.popen is not None
+    if restart and (url := move_taken_web_port(p)) is not None:
+        print(f"pfleet loopback: the web view's port was taken while the base station "
+              f"was down; it moves to {url}", flush=True)
     out: Any = open(p.log, "ab" if restart else "wb")  # noqa: SIM115 (closed below)
     try:
         stdout = None if p.tty else out

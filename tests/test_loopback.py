@@ -353,3 +353,28 @@ def test_agents_hear_only_their_consensus_neighbours(tmp_path: Path) -> None:
         # grid at ~18 m), and test_loopback_mission1_with_scheduled_dropout bounds K = 2
         assert row["estimates"] > 100 and math.isfinite(row["rmse"]), row
         assert row["consensus_received"] > 0 and row["rejected"] == 0, row
+
+
+def test_a_restarted_base_station_gets_a_free_web_port_if_its_own_was_taken(tmp_path):
+    """It must bind the address it is given or exit: another fleet on the host may have
+    taken the port while it was down (the fault tests beside the others did)."""
+    import socket
+
+    from protocol.ports import free_port
+    from sim.loopback import Proc, move_taken_web_port
+
+    port = free_port()
+    base = Proc("base", ["pfleet", "base", "--web", f"127.0.0.1:{port}", "--view", "none"],
+                tmp_path / "base.log", "base")
+    assert move_taken_web_port(base) is None  # free (a stopped server's TIME_WAIT too)
+    with socket.socket() as taker:
+        taker.bind(("127.0.0.1", port))
+        taker.listen()
+        url = move_taken_web_port(base)
+        new = int(base.argv[3].rsplit(":", 1)[1])
+        assert new != port and url == f"http://127.0.0.1:{new}/"
+        assert base.argv[4:] == ["--view", "none"]
+    off = Proc("base", ["pfleet", "base", "--web", "off"], tmp_path / "b.log", "base")
+    agent = Proc("a1", ["pfleet", "agent", "--web", f"127.0.0.1:{new}"], tmp_path / "a.log",
+                 "agent")
+    assert move_taken_web_port(off) is None and move_taken_web_port(agent) is None

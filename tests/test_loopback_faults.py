@@ -56,9 +56,8 @@ def run(tmp_path_factory) -> tuple[Path, dict, subprocess.CompletedProcess]:
         [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", str(mission),
          "--duration", "19", "--run-dir", str(rd), "--view", "none", "--seed", "4",
          "--dropout-schedule", "none", "--faults", FAULTS,
-         # no web view: its base station restarts three times, and a fleet of a test
-         # running beside this one may take the default port while it is down (the
-         # restarted base station then cannot bind the address it was given and exits)
+         # no web view (not under test here): its base station restarts three times,
+         # and each restart would take a fleet beside it off the default port
          "--web", "off",
          "--insecure"],  # the flood joins as an outsider: plain TCP (TLS keeps it out)
         cwd=ROOT, capture_output=True, text=True, timeout=150)

@@ -124,6 +124,7 @@ class Inbox:
         #: queued items that make wait_urgent() return before its timeout
         self.wake_backlog = wake_backlog
         self._wake = False
+        self._any_waiters = 0  # threads in wait() / get(): they wake for any item
         self._counters: dict[str, int] = {}
         self.last_error: str | None = None
 
@@ -137,7 +138,8 @@ class Inbox:
             self._count("overflow.commands" if is_cmd else "overflow", dropped)
         if urgent or is_cmd or len(self._main.q) >= self.wake_backlog:
             self._wake = True
-        self._cond.notify()
+        if self._wake or self._any_waiters:  # (a lazy item must not wake wait_urgent's
+            self._cond.notify_all()          # thread only for it to sleep again)
 
     def _pop(self) -> Received | LivelinessEvent:
         return self._cmds.pop() if self._cmds.q else self._main.pop()
@@ -178,14 +180,21 @@ class Inbox:
     def get(self, timeout: float | None = None) -> Received | LivelinessEvent | None:
         """The oldest item, waiting up to ``timeout`` s (None: forever); None on timeout."""
         with self._cond:
-            if not self._cond.wait_for(self._any, timeout):
+            if not self._wait_any(timeout):
                 return None
             return self._pop()
 
     def wait(self, timeout: float | None = None) -> bool:
         """Wait until something is queued; True if so."""
         with self._cond:
+            return self._wait_any(timeout)
+
+    def _wait_any(self, timeout: float | None) -> bool:
+        self._any_waiters += 1
+        try:
             return self._cond.wait_for(self._any, timeout)
+        finally:
+            self._any_waiters -= 1
 
     def wait_urgent(self, timeout: float) -> bool:
         """Wait up to ``timeout`` s for an urgent item (or a backlog); True if woken."""

@@ -74,3 +74,30 @@ def test_the_mesh_marks_gossip_lazy_and_commands_urgent():
 
     assert {"particles", "tiles", "state", "bearing"} <= LAZY_KINDS
     assert not LAZY_KINDS & {"cmd/vehicle", "cmd/link", "cmd/mission", "ack"}
+
+
+def test_lazy_items_do_not_even_wake_the_waiting_thread():
+    """wait_urgent's thread sleeps through gossip: a notify per lazy item would wake it
+    (a thread switch and a GIL hand-off per message) only for it to sleep again."""
+
+    class CountingCondition(threading.Condition):
+        wakes = 0
+
+        def wait(self, timeout=None):
+            out = super().wait(timeout)
+            CountingCondition.wakes += 1
+            return out
+
+    inbox = Inbox()
+    inbox._cond = CountingCondition()
+    woken = []
+    waiter = threading.Thread(target=lambda: woken.append(inbox.wait_urgent(30.0)))
+    waiter.start()
+    time.sleep(0.05)
+    for i in range(50):
+        inbox.accept("received.particles", _lazy(i), urgent=False)
+        time.sleep(0.002)
+    assert woken == [] and CountingCondition.wakes == 0
+    inbox.accept("liveliness", LivelinessEvent("k", True, 0))
+    waiter.join(30.0)
+    assert woken == [True] and CountingCondition.wakes == 1 and len(inbox.drain()) == 51

@@ -295,6 +295,8 @@ def test_a_web_fault_never_reaches_the_base_station(caplog):
         monitor = None  # snapshot() fails on it
 
     class Srv:
+        viewers = 0
+
         def pending(self):
             return []
 
@@ -307,11 +309,13 @@ def test_a_web_fault_never_reaches_the_base_station(caplog):
 
 
 def test_snapshots_at_4_hz_on_the_loop_clock():
-    """The hook hands the server a snapshot every 0.25 s of the loop's clock (>= 2 Hz)."""
+    """The hook hands the server a snapshot every 0.25 s of the loop's clock (>= 2 Hz)
+    while a page is connected."""
     m = load(MISSION)
 
     class Srv:
         sent: list[float] = []
+        viewers = 1
 
         def pending(self):
             return []
@@ -329,3 +333,26 @@ def test_snapshots_at_4_hz_on_the_loop_clock():
         hook.tick(Base(), 100.0 + i * 0.05)
     assert len(srv.sent) == 40
     assert max(np.diff(srv.sent)) == pytest.approx(0.25)
+
+
+def test_snapshots_come_at_4_hz_to_a_page_and_at_1_hz_to_nobody():
+    """Building and encoding the snapshot grows with the fleet; with no page connected
+    only /api/snapshot and a page's first frame use it."""
+    from basestation.web.hook import IDLE_PUBLISH_S, PUBLISH_S
+
+    class Srv:
+        viewers = 0
+
+    srv = Srv()
+    hook = WebHook(srv)
+
+    def due_times(t_end: float) -> list[float]:
+        return [k * 0.05 for k in range(int(t_end / 0.05)) if hook.due(k * 0.05)]
+
+    idle = due_times(5.0)
+    assert len(idle) == 5 and IDLE_PUBLISH_S == 1.0  # 0, 1, 2, 3, 4 s
+    srv.viewers, hook.next_publish = 1, 0.0
+    watched = due_times(5.0)
+    assert len(watched) == 20 and PUBLISH_S == 0.25
+    server = WebServer("127.0.0.1", 0, controls=False)
+    assert server.viewers == 0

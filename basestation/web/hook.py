@@ -2,7 +2,9 @@
 
 ``WebHook.on_message`` folds what the loop heard into the :class:`Picture`;
 ``WebHook.tick`` (every loop turn) answers queued control requests and, every
-:data:`PUBLISH_S`, hands a fresh snapshot to the server thread. For the base station
+:data:`PUBLISH_S` (:data:`IDLE_PUBLISH_S` while no page is connected: only
+``/api/snapshot`` and a page's first frame use it then), hands a fresh snapshot to the
+server thread. For the base station
 (:meth:`WebHook.tick` with ``base``) a control request is applied through the base
 station's own :class:`basestation.tracker.CommandTracker` -- the same reliable,
 acknowledged path as its scheduled dropouts and plan commands -- inside the base
@@ -26,6 +28,9 @@ log = logging.getLogger("pfleet.web")
 
 #: seconds between snapshots (4 Hz; the issue asks for >= 2 Hz)
 PUBLISH_S = 0.25
+#: ... while no page is connected (the snapshot's cost grows with the fleet: ~16 % of a
+#: K = 4 base station's CPU went to building and encoding it for nobody)
+IDLE_PUBLISH_S = 1.0
 DEFAULT_WEB = "127.0.0.1:8765"
 #: the default address is served this long after start (see WebHook.start)
 BACKGROUND_DELAY_S = 3.0
@@ -141,7 +146,8 @@ class WebHook:
         """Whether a snapshot is due (and schedule the next)."""
         if now < self.next_publish:
             return False
-        self.next_publish = now + PUBLISH_S
+        watched = self.server is not None and self.server.viewers > 0
+        self.next_publish = now + (PUBLISH_S if watched else IDLE_PUBLISH_S)
         return True
 
     def publish(self, monitor: Monitor, now: float, frame: Frame) -> None:

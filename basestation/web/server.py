@@ -96,6 +96,11 @@ class WebServer:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"http://{host}:{self.port}/"
 
+    @property
+    def viewers(self) -> int:
+        """Pages connected now (any thread)."""
+        return len(self._clients)
+
     def publish(self, snap: dict[str, Any]) -> None:
         """Push ``snap`` to every client (any thread; never blocks on the network)."""
         text = json.dumps(snap, separators=(",", ":"), allow_nan=False)

@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 
 from agent.core import AgentCore
+from agent.feed import feed
+from protocol import VehicleState
+from protocol.keys import Keys
 from tests.fleetdoc import mission, running
 
 TARGET = np.array([10.0, 60.0])
@@ -223,10 +226,6 @@ def test_a_stale_target_state_is_no_ground_truth():
     """A target starting up published east/north 0, 0 (no frame yet) marked stale; fed
     as truth it gave a simulated bearing 180 degrees off that stranded pf-fused ~30 m
     away for 25 s (a loaded CI run). Stale states move nothing; a fresh one does."""
-    from agent.feed import feed
-    from protocol import VehicleState
-    from protocol.keys import Keys
-
     core, keys = _core(), Keys("pfleet")
     core.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
 

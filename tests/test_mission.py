@@ -7,7 +7,17 @@ import math
 
 import pytest
 
-from agent.mission import MissionError, estimator_params, from_dict, gossip_hz, parse, to_document
+import sim.missions
+from agent.layout import with_agents
+from agent.mission import (
+    MissionError,
+    consensus_neighbours,
+    estimator_params,
+    from_dict,
+    gossip_hz,
+    parse,
+    to_document,
+)
 
 BASE = """
 [datum]
@@ -254,10 +264,6 @@ def test_base_check_names_the_bad_filter_key(tmp_path, capsys) -> None:
 def test_consensus_neighbours_are_the_nearest_agents_by_start_position() -> None:
     """Unset (the shipped missions): every other agent, a full mesh as the paper's;
     ``agents.neighbours = N``: the N nearest by start, ties by id."""
-    import sim.missions
-    from agent.layout import with_agents
-    from agent.mission import consensus_neighbours
-
     for n in (1, 2, 3, 4):
         m = sim.missions.load(n)
         assert m.agent.neighbours is None

@@ -124,7 +124,7 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
         received: dict[str, int] = defaultdict(int)
         drops: dict[str, list[float]] = defaultdict(list)
         health: Health | None = None
-        heard: list[tuple[float, str]] = []
+        heard: list[tuple[float, str, str]] = []
         last_t: float | None = None
         if path.is_file():
             for r in read_log(path):
@@ -133,7 +133,7 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
                 last_t = r.log_time_ns / 1e9
                 if m is not None and info is not None and info.kind in SENDER_KINDS \
                         and info.owner != a:  # publish time: its arrival (agent/node.py)
-                    heard.append((r.publish_time_ns / 1e9, info.owner))
+                    heard.append((r.publish_time_ns / 1e9, info.owner, info.kind))
                 if isinstance(m, Estimate) and m.agent == a:
                     p = _interp(times, pts, m.time)
                     if p is not None:

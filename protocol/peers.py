@@ -4,7 +4,10 @@ Real outages, as opposed to the emulated ones of the link emulator (which drops
 consensus *after* the message arrived and was recorded), show up as silence: nothing
 at all heard from a peer. Every vehicle publishes its state at 5 Hz, so a receiver that
 hears nothing from a sender for :data:`SILENT_AFTER_S` (five missed states) has lost
-the directed link sender -> receiver. The same tracker runs live (the agent feeds it
+the directed link sender -> receiver. A peer heard only through its 1 Hz Health (the
+base station publishes no state) gets :data:`SLOW_SILENT_AFTER_S` instead: at 1 s its
+every next Health, arriving a few ms after the tick, had made it "lost" and "regained"
+once a second. The same tracker runs live (the agent feeds it
 every received message, its liveliness and transport events, ticks it at each Health)
 and offline (:func:`outages` over a receiver's recorded log, for the run summary), so
 both count the same windows.
@@ -33,6 +36,12 @@ from .keys import Keys
 
 #: no message from a peer for this long (5 missed 5 Hz states) = the link is down
 SILENT_AFTER_S = 1.0
+#: no message for this long from a peer only ever heard through Health (1 Hz): three
+#: missed
+SLOW_SILENT_AFTER_S = 3.5
+#: key kinds a peer publishes at its Health's 1 Hz only (a peer that sent nothing else
+#: gets the slow threshold)
+SLOW_KINDS = frozenset({"health", "ack"})
 #: peers tracked at most (more are counted as ``peers.untracked``)
 MAX_PEERS = 256
 #: closed outage windows kept
@@ -78,6 +87,7 @@ class _Peer:
     last_heard: float | None = None
     silent_from: float | None = None  # open silence outage: last time heard
     alive: bool | None = None
+    fast: bool = False  # sent something besides SLOW_KINDS (a vehicle's 5 Hz state)
     lost: int = 0
     regained: int = 0
 
@@ -92,6 +102,10 @@ class PeerTracker:
         self._transports: set[str] = set()
         self._counters: dict[str, int] = {}
         self.windows: list[Outage] = []
+
+    def _silent_after(self, p: _Peer) -> float:
+        return self.silent_after_s if p.fast else max(self.silent_after_s,
+                                                      SLOW_SILENT_AFTER_S)
 
     def _count(self, name: str, n: int = 1) -> None:
         self._counters[name] = self._counters.get(name, 0) + n
@@ -121,19 +135,21 @@ class PeerTracker:
         return PeerEvent(peer, "lost", "silence", t, since)
 
     # ------------------------------------------------------------------ inputs
-    def heard(self, peer: str, t: float) -> list[PeerEvent]:
-        """A message owned by ``peer`` arrived at ``t``."""
+    def heard(self, peer: str, t: float, kind: str | None = None) -> list[PeerEvent]:
+        """A message owned by ``peer`` arrived at ``t``; ``kind`` its key kind (None:
+        not one of ``SLOW_KINDS``)."""
         p = self._peer(peer)
         if p is None:
             return []
         events = []
         if p.silent_from is None and p.last_heard is not None \
-                and t - p.last_heard >= self.silent_after_s:  # a gap no tick saw (offline)
+                and t - p.last_heard >= self._silent_after(p):  # a gap no tick saw (offline)
             events.append(self._lose(peer, p, p.last_heard, t))
         if p.silent_from is not None:
             events.append(self._close(peer, p, p.silent_from, t))
         if p.last_heard is None or t > p.last_heard:
             p.last_heard = t
+        p.fast = p.fast or kind not in SLOW_KINDS
         return events
 
     def liveliness(self, peer: str, alive: bool, t: float) -> list[PeerEvent]:
@@ -158,10 +174,11 @@ class PeerTracker:
             self._count("zenoh.transports_closed")
 
     def tick(self, t: float) -> list[PeerEvent]:
-        """Silence detection at ``t``: a peer unheard for ``silent_after_s`` is lost."""
+        """Silence detection at ``t``: a peer unheard for ``silent_after_s`` is lost
+        (``SLOW_SILENT_AFTER_S`` if it was only ever heard through Health)."""
         return [self._lose(name, p, p.last_heard, t) for name, p in self._peers.items()
                 if p.silent_from is None and p.last_heard is not None
-                and t - p.last_heard >= self.silent_after_s]
+                and t - p.last_heard >= self._silent_after(p)]
 
     # ------------------------------------------------------------------ state
     def open_outages(self) -> list[Outage]:
@@ -176,7 +193,7 @@ class PeerTracker:
         for name, p in sorted(self._peers.items()):
             out[name] = {
                 "up": p.silent_from is None and p.last_heard is not None
-                and t - p.last_heard < self.silent_after_s,
+                and t - p.last_heard < self._silent_after(p),
                 "alive": p.alive,
                 "heard_age": None if p.last_heard is None else round(max(0.0, t - p.last_heard), 3),
                 "lost": p.lost,
@@ -190,18 +207,19 @@ class PeerTracker:
         return {**self._counters, "zenoh.transports": len(self._transports)}
 
 
-def outages(heard: Iterable[tuple[float, str]], receiver: str,
+def outages(heard: Iterable[tuple[float, str] | tuple[float, str, str]], receiver: str,
             silent_after_s: float = SILENT_AFTER_S, end: float | None = None,
             open_min_s: float = 5.0) -> list[Outage]:
-    """Real outage windows into ``receiver`` from its ``(time, sender)`` receptions.
+    """Real outage windows into ``receiver`` from its ``(time, sender[, kind])``
+    receptions (``kind``: the key kind, for :data:`SLOW_KINDS`).
 
     ``heard`` must be in time order. An outage still on at ``end`` (the receiver's last
     record) is kept (``end`` None) only if it began at least ``open_min_s`` before:
     peers stopping at the end of a run are not outages.
     """
     tr = PeerTracker(receiver, silent_after_s)
-    for t, sender in heard:
-        tr.heard(sender, t)
+    for t, sender, *kind in heard:
+        tr.heard(sender, t, *kind)
     out = list(tr.windows)
     if end is not None:
         tr.tick(end)
@@ -231,8 +249,8 @@ class PeerWatch:
         if isinstance(item, Received):
             info = self.keys.parse(item.key) if item.message is not None else None
             if info is not None and info.kind in SENDER_KINDS:  # heard when it arrived
-                self._emit(self.tracker.heard(info.owner, min(t, item.recv_time_ns / 1e9)),
-                           t_ns)
+                self._emit(self.tracker.heard(info.owner, min(t, item.recv_time_ns / 1e9),
+                                              info.kind), t_ns)
         elif isinstance(item, LivelinessEvent):
             if item.info is not None:
                 self._emit(self.tracker.liveliness(item.info.owner, item.alive, t), t_ns)

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 from protocol import Health, Keys, VehicleState, decode, encode
 from protocol.inbox import LivelinessEvent, Received, TransportChange
-from protocol.peers import MAX_PEERS, Outage, PeerTracker, PeerWatch, outages
+from protocol.peers import (
+    MAX_PEERS,
+    SLOW_SILENT_AFTER_S,
+    Outage,
+    PeerTracker,
+    PeerWatch,
+    outages,
+)
 
 
 def _heard_every(tr: PeerTracker, peer: str, t0: float, t1: float, dt: float = 0.2) -> None:
@@ -35,6 +42,24 @@ def test_snapshot_up_follows_the_silence_threshold() -> None:
     tr.heard("a1", 10.0)
     assert tr.snapshot(10.5)["a1"]["up"] is True
     assert tr.snapshot(11.0)["a1"]["up"] is False
+
+
+def test_a_peer_heard_only_through_its_1_hz_health_is_not_lost_between_two() -> None:
+    # measured: the base station (Health only, 1 Hz) was "lost" and "regained" once a
+    # second at every agent, its next Health arriving ms after the 1 s threshold
+    tr = PeerTracker("a2", silent_after_s=1.0)
+    events = []
+    for i in range(10):
+        events += tr.heard("base", i * 1.004, "health") + tr.tick(i * 1.004 + 1.002)
+    assert events == [] and tr.snapshot(10.0)["base"]["up"] is True
+    assert [e.kind for e in tr.tick(9 * 1.004 + SLOW_SILENT_AFTER_S)] == ["lost"]
+    # a vehicle that sends its 5 Hz state keeps the 1 s threshold, even after a Health
+    tr.heard("a1", 20.0, "state")
+    tr.heard("a1", 20.1, "health")
+    assert [e.peer for e in tr.tick(21.1)] == ["a1"]
+    # offline, the same: a Health-only sender 1.004 s apart has no outage
+    assert outages([(i * 1.004, "base", "health") for i in range(10)], "a2", 1.0) == []
+    assert len(outages([(i * 1.004, "base", "state") for i in range(10)], "a2", 1.0)) == 9
 
 
 def test_offline_gaps_without_ticks_give_the_same_windows() -> None:

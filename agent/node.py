@@ -227,7 +227,7 @@ class AgentNode(Process):
             if self._refused(item, msg, t_ns):
                 return
         if isinstance(msg, Health):
-            return  # peers' health: liveness only (agent/lostlink.py)
+            return  # the base station's health: liveness only (agent/lostlink.py)
         if isinstance(msg, VehicleCommand):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self._vehicle_command(msg, t_ns)
@@ -478,7 +478,10 @@ class AgentNode(Process):
         k = self.keys
         for key in k.commands_for(self.id):
             self.mesh.subscribe(key, self.inbox)
-        self.mesh.subscribe(k.health(), self.inbox)  # liveness of base and peers
+        # the base station's liveness (it publishes no state); the peers' is their 5 Hz
+        # state, so their Health (1 Hz, ~1 kB, ~190 us to decode and check) is not
+        # taken: at K = 16 that was 15 messages a second per agent for nothing
+        self.mesh.subscribe(k.health("base"), self.inbox)
         self._subscribe_peers()
 
     def _peer_keys(self) -> tuple[str, ...]:

@@ -11,6 +11,7 @@ from agent.estimators import (
     lambda_max,
     make_estimator,
 )
+from agent.estimators.dispersion import moments
 from agent.estimators.spreading import spread, spread_scale
 
 
@@ -121,3 +122,15 @@ def test_fast_E_equals_naive():
     e_fast, e_naive = dispersion_fast(p, q), dispersion_naive(p, q)
     np.testing.assert_allclose(e_fast, e_naive, rtol=1e-9, atol=1e-8)
     assert lambda_max(e_fast) == pytest.approx(np.linalg.eigvalsh(e_naive).max(), rel=1e-9)
+
+
+def test_moments_are_bit_identical_to_numpy_mean_and_the_covariance_formula():
+    # the estimators' published means must not change with the faster sum: values over
+    # six decades, where a different summation order would change the last bits
+    rng = np.random.default_rng(3)
+    for n in (1, 7, 2000, 4999):
+        p = rng.normal(size=(n, 2)) * 10 ** rng.uniform(-3, 3, size=(n, 2))
+        m, c = moments(p)
+        d = p - p.mean(axis=0)
+        assert np.array_equal(m, p.mean(axis=0))
+        assert np.array_equal(c, (d.T @ d) / n)

@@ -58,6 +58,7 @@ import numpy as np
 
 from ._validate import _as_float_array, as_point
 from .api import Area, BearingBatch, Estimate, EstimatorInputError
+from .dispersion import moments
 from .likelihood import bearing_log_likelihood, normalise_log_weights
 from .motion import constant_velocity, random_walk
 from .pf import check_sender, measurement_inputs
@@ -363,9 +364,8 @@ class FusedParticleFilter:
 
     def estimate(self) -> Estimate:
         p = self._p[:, :2].astype(np.float64)
-        mean = p.mean(axis=0)
-        d = p - mean
-        return Estimate(mean=mean, cov=(d.T @ d) / p.shape[0],
+        mean, cov = moments(p)
+        return Estimate(mean=mean, cov=cov,
                         tiled_mean=tiled_mean(p, self._origin, self.tile_side),
                         lambda_max=None, spread_scale=0.0, dropout=self._dropout)
 

@@ -19,7 +19,7 @@ import numpy as np
 from .. import geo
 from ._validate import as_cloud, as_point, as_positive, as_scalar
 from .api import Area, Estimate, EstimatorInputError, validate_each
-from .dispersion import dispersion_mixture, lambda_max
+from .dispersion import dispersion_mixture, lambda_max, moments
 from .likelihood import bearing_log_likelihood, normalise_log_weights
 from .motion import random_walk
 from .resample import resample
@@ -201,11 +201,10 @@ class ParticleFilter:
 
     def estimate(self) -> Estimate:
         p = self._p.astype(np.float64)
-        mean = p.mean(axis=0)
-        d = p - mean
+        mean, cov = moments(p)
         return Estimate(
             mean=mean,
-            cov=(d.T @ d) / p.shape[0],
+            cov=cov,
             tiled_mean=tiled_mean(p, self._origin, self.tile_side),
             lambda_max=self._lambda_max,
             spread_scale=self._spread_scale,

@@ -54,6 +54,8 @@ again and its first ``history_s`` of bearings are taken for duplicates.
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 from ._validate import _as_float_array, as_point
@@ -94,17 +96,17 @@ def as_bearing_batch(payload, plausible: tuple[np.ndarray, np.ndarray],
     if not np.issubdtype(seq.dtype, np.integer) or (n and int(seq.min()) < 0):
         raise EstimatorInputError("bearing seq: expected integers >= 0")
     seq = seq.astype(np.int64)
-    if np.unique(seq).size != n:
+    if len(set(seq.tolist())) != n:  # sets and .all(): ~30 bearings, numpy's calls cost
         raise EstimatorInputError("bearing seq: duplicates")
     age, obs = age.astype(np.float64), obs.astype(np.float64)
-    if not (np.all(np.isfinite(age)) and np.all(np.isfinite(obs))):
+    if not (np.isfinite(age).all() and np.isfinite(obs).all()):
         raise EstimatorInputError("bearing batch: NaN/inf")
     if n and (age.min() < 0 or obs[:, 3].min() <= 0):
         raise EstimatorInputError("bearing batch: ages must be >= 0 and sigmas > 0")
-    if n and np.unique(np.rint(age / dt), return_counts=True)[1].max() > MAX_PER_STEP:
+    if n and Counter(np.rint(age / dt).tolist()).most_common(1)[0][1] > MAX_PER_STEP:
         raise EstimatorInputError(f"bearing batch: more than {MAX_PER_STEP} bearings in a step")
     lo, hi = plausible
-    if n and not (np.all(obs[:, :2] >= lo) and np.all(obs[:, :2] <= hi)):
+    if n and not ((obs[:, :2] >= lo).all() and (obs[:, :2] <= hi).all()):
         raise EstimatorInputError("bearing batch: an agent position outside the plausible "
                                   "region (search area grown by its diagonal)")
     return BearingBatch(seq, age, obs)
@@ -326,30 +328,28 @@ class FusedParticleFilter:
     def _file(self, sender: str, b: BearingBatch,
               now: list[tuple[float, float, float, float]]) -> int | None:
         """File ``b``'s new bearings at their steps (those of this step also in ``now``);
-        the oldest step touched, or None if nothing new and fresh."""
+        the oldest step touched, or None if nothing new and fresh. Plain lists: a batch
+        is ~30 bearings, where numpy's per-call cost dominated (~40 us a message)."""
         seen = self._seen.setdefault(sender, {})
-        if b.seq.size == 0:
+        seqs = b.seq.tolist()
+        new = [i for i, s in enumerate(seqs) if s not in seen]
+        if not new:
             return None
-        known = np.fromiter(seen.keys(), dtype=np.int64, count=len(seen))
-        new = ~np.isin(b.seq, known)
-        if not new.any():
-            return None
-        steps = self._k - 1 - np.rint(b.age / self.dt).astype(np.int64)
-        np.minimum(steps, self._k, out=steps)
+        steps = [min(k, self._k) for k in
+                 (self._k - 1 - np.rint(b.age / self.dt).astype(np.int64)).tolist()]
         oldest = max(1, self._k - self.history + 1)  # needs the snapshot of step k_b - 1
-        fresh = new & (steps >= oldest)
-        self.stale_bearings += int(np.count_nonzero(new & ~fresh))
-        for s, k in zip(b.seq[new].tolist(), steps[new].tolist(), strict=True):
-            seen[s] = k
-        if not fresh.any():
+        fresh = [i for i in new if steps[i] >= oldest]
+        self.stale_bearings += len(new) - len(fresh)
+        for i in new:
+            seen[seqs[i]] = steps[i]
+        if not fresh:
             return None
-        idx = np.flatnonzero(fresh)
-        for i in idx[np.lexsort((b.seq[idx], steps[idx]))].tolist():
-            x, y, th, s = b.obs[i].tolist()
-            self._applied.setdefault(int(steps[i]), []).append((x, y, th, s))
-        k0 = int(steps[fresh].min())
+        obs = b.obs.tolist()
+        for i in sorted(fresh, key=lambda i: (steps[i], seqs[i])):
+            self._applied.setdefault(steps[i], []).append(tuple(obs[i]))
+        k0 = min(steps[i] for i in fresh)
         if k0 == self._k:
-            now.extend(tuple(r) for r in b.obs[fresh].tolist())
+            now.extend(tuple(obs[i]) for i in fresh)
         return k0
 
     def set_dropout(self, active: bool) -> None:

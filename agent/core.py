@@ -307,7 +307,7 @@ class AgentCore:
     def on_own_state(self, t: float, pos: np.ndarray, heading: float) -> None:
         """Own vehicle position (local frame, m) and compass heading (rad)."""
         p = np.asarray(pos, dtype=float).reshape(2)
-        if not (np.all(np.isfinite(p)) and math.isfinite(heading)):
+        if not (np.isfinite(p).all() and math.isfinite(heading)):
             return
         self._pos = p
         self._heading = float(heading)
@@ -316,13 +316,13 @@ class AgentCore:
     def on_peer_state(self, t: float, vehicle: str, pos: np.ndarray) -> None:
         """Another vehicle's position (used by the ``range`` link model)."""
         p = np.asarray(pos, dtype=float).reshape(2)
-        if vehicle != self.id and np.all(np.isfinite(p)):
+        if vehicle != self.id and np.isfinite(p).all():
             self.links.set_position(vehicle, p)
 
     def on_target_truth(self, t: float, pos: np.ndarray) -> None:
         """The target's published position: the simulated sensor's ground truth."""
         p = np.asarray(pos, dtype=float).reshape(2)
-        if np.all(np.isfinite(p)):
+        if np.isfinite(p).all():
             self._truth, self._truth_t = p, float(t)
 
     def on_bearing(
@@ -340,7 +340,7 @@ class AgentCore:
         if self._pos is None or not (math.isfinite(bearing) and math.isfinite(sigma) and sigma > 0):
             return False
         p = None if pos is None else np.asarray(pos, dtype=float).reshape(2)
-        if (p is not None and not np.all(np.isfinite(p))) or (
+        if (p is not None and not np.isfinite(p).all()) or (
                 heading is not None and not math.isfinite(heading)):
             return False
         self._bearings.append(self._applied(t, bearing, sigma, relative, pos=p, heading=heading))

@@ -47,12 +47,15 @@ def choice(name: str, v: Any, allowed: tuple[str, ...]) -> str:
 
 def real(name: str, v: Any, lo: float | None = None, hi: float | None = None) -> float:
     """A finite float (ints accepted), optionally within ``[lo, hi]``."""
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+    if type(v) is float:  # what msgpack decodes: skip the isinstance chain (every message)
+        f = v
+    elif isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
         raise MessageError(f"{name}: expected a number, got {type(v).__name__}")
-    try:
-        f = float(v)
-    except OverflowError as e:  # huge int
-        raise MessageError(f"{name}: number out of range") from e
+    else:
+        try:
+            f = float(v)
+        except OverflowError as e:  # huge int
+            raise MessageError(f"{name}: number out of range") from e
     if not math.isfinite(f):
         raise MessageError(f"{name}: not finite ({f})")
     if lo is not None and f < lo:
@@ -106,7 +109,7 @@ def small_vector(name: str, v: Any, shape: tuple[int, ...]) -> np.ndarray:
         raise MessageError(f"{name}: expected shape {shape}, got {a.shape}")
     if not _numeric(v, len(shape)):  # np.array() above also turns "1.5", True, b"1" into floats
         raise MessageError(f"{name}: expected numbers (not str or bool)")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise MessageError(f"{name}: not finite")
     a.setflags(write=False)
     return a
@@ -143,7 +146,7 @@ def bulk_array(
         if not np.isfinite(a).all():
             raise MessageError(f"{name}: not finite")
     else:
-        if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
+        if v.dtype.kind == "f" and not np.isfinite(v).all():
             raise MessageError(f"{name}: not finite")
         info = np.iinfo(target)
         if v.size and (v.min() < info.min or v.max() > info.max):

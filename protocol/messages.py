@@ -235,9 +235,9 @@ class TileMessage(Message):
             raise MessageError(f"indices {idx.shape} and probs {pr.shape} differ in length")
         if idx.size and int(idx.max()) >= rows * cols:
             raise MessageError("indices: tile index outside the grid")
-        if idx.size > 1 and not bool(np.all(idx[1:] > idx[:-1])):  # ours are sorted: O(n)
+        if idx.size > 1 and not bool((idx[1:] > idx[:-1]).all()):  # ours are sorted: O(n)
             srt = np.sort(idx)  # any order is valid; only duplicates are not
-            if bool(np.any(srt[1:] == srt[:-1])):
+            if bool((srt[1:] == srt[:-1]).any()):
                 raise MessageError("indices: duplicate tile index")
         if pr.size and float(pr.min()) < 0.0:
             raise MessageError("probs: negative probability")

@@ -7,6 +7,7 @@ rejected input (NaN/inf, wrong shape, empty, wrong type) raises
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import numpy as np
@@ -21,9 +22,7 @@ def _as_float_array(x, name: str) -> np.ndarray:
         a = np.asarray(x)
     except Exception as exc:  # ragged lists etc.
         raise EstimatorInputError(f"{name}: not an array ({exc})") from exc
-    if a.dtype == object or not (
-        np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)
-    ):
+    if a.dtype.kind not in "fiu":  # floating or (un)signed integer: not bool/object/complex
         raise EstimatorInputError(f"{name}: expected a numeric array, got dtype {a.dtype}")
     return a
 
@@ -34,7 +33,7 @@ def as_point(x, name: str = "position") -> np.ndarray:
     if a.shape != (2,):
         raise EstimatorInputError(f"{name}: expected shape (2,), got {a.shape}")
     a = a.astype(np.float64)
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise EstimatorInputError(f"{name}: not finite: {a.tolist()}")
     return a
 
@@ -47,7 +46,7 @@ def as_scalar(x, name: str) -> float:
     if a.ndim != 0 and a.shape != (1,):
         raise EstimatorInputError(f"{name}: expected a scalar, got shape {a.shape}")
     v = float(a.reshape(()))
-    if not np.isfinite(v):
+    if not math.isfinite(v):
         raise EstimatorInputError(f"{name}: not finite: {v}")
     return v
 
@@ -68,7 +67,7 @@ def as_cloud(x, name: str = "particles", dtype=np.float32) -> np.ndarray:
         raise EstimatorInputError(f"{name}: empty")
     with np.errstate(over="ignore", invalid="ignore"):  # overflow -> inf, rejected below
         out = np.array(a, dtype=dtype, order="C", copy=True)
-    if not np.all(np.isfinite(out)):
+    if not np.isfinite(out).all():
         raise EstimatorInputError(f"{name}: contains NaN/inf (or overflows {np.dtype(dtype)})")
     return out
 
@@ -97,10 +96,10 @@ def as_tile_payload(payload, n_tiles: int) -> tuple[np.ndarray, np.ndarray]:
             f"tile indices out of range [0, {n_tiles}): min {idx.min()}, max {idx.max()}"
         )
     srt = np.sort(idx)  # (np.unique hashes: ~10x slower for a few thousand indices)
-    if np.any(srt[1:] == srt[:-1]):
+    if (srt[1:] == srt[:-1]).any():
         raise EstimatorInputError("tile indices: duplicates")
     prob = prob.astype(np.float64)
-    if not np.all(np.isfinite(prob)) or prob.min() < 0.0:
+    if not np.isfinite(prob).all() or prob.min() < 0.0:
         raise EstimatorInputError("tile probabilities: must be finite and >= 0")
     total = float(prob.sum())
     if not 0.0 < total <= 1.0 + 1e-3:

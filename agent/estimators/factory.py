@@ -153,7 +153,7 @@ def make_estimator(
     p = resolve_params(kind, params)
     if not isinstance(area, Area):
         raise EstimatorConfigError(f"area: expected an Area, got {type(area).__name__}")
-    if not (np.all(np.isfinite([area.xmin, area.ymin, area.xmax, area.ymax]))
+    if not (np.isfinite([area.xmin, area.ymin, area.xmax, area.ymax]).all()
             and area.xmax > area.xmin and area.ymax > area.ymin):
         raise EstimatorConfigError(f"area: needs finite xmin < xmax, ymin < ymax, got {area}")
     if not isinstance(rng, np.random.Generator):

@@ -149,7 +149,7 @@ class ParticleFilter:
         if q.shape[0] > MAX_RECEIVED:
             raise EstimatorInputError(f"received particles: {q.shape[0]} > {MAX_RECEIVED}")
         lo, hi = self._plausible
-        if not (np.all(q >= lo) and np.all(q <= hi)):
+        if not ((q >= lo).all() and (q <= hi).all()):
             raise EstimatorInputError(
                 f"received particles: outside the plausible region {lo.tolist()}..{hi.tolist()}"
                 " (search area grown by its diagonal)"

@@ -32,13 +32,18 @@ def resample_counts(
         # number of sorted uniforms <= each CDF value. np.interp is a merge-like walk
         # (binary search with a guess from the previous query), faster than searchsorted
         # here: floor(interp) on the ramp 1..m is exactly that count.
-        n = np.floor(np.interp(cdf, u, np.arange(1.0, m + 1.0), left=0.0, right=float(m)))
+        # (the cast below truncates; interp's counts are >= 0, so that is the floor)
+        n = np.interp(cdf, u, np.arange(1.0, m + 1.0), left=0.0, right=float(m))
     else:
         raise ValueError(f"unknown resampling method {method!r}; one of {RESAMPLING_METHODS}")
     n = n.astype(np.int64)
-    np.clip(n, 0, m, out=n)
+    np.minimum(n, m, out=n)  # ufuncs, not np.clip / np.diff's wrappers: ~5 calls a step
+    np.maximum(n, 0, out=n)
     n[-1] = m
-    return np.diff(n, prepend=0)
+    counts = np.empty_like(n)
+    counts[0] = n[0]
+    np.subtract(n[1:], n[:-1], out=counts[1:])
+    return counts
 
 
 def resample(

@@ -39,6 +39,14 @@ def bearing(frm: np.ndarray, to: np.ndarray) -> np.ndarray | float:
     return float(b) if np.ndim(b) == 0 else b
 
 
+def coincident(a, b) -> bool:
+    """Whether two positions are the same (bearing undefined): ``np.allclose(a, b)``'s
+    test, ``|a - b| <= 1e-8 + 1e-5 |b|`` per coordinate, in plain floats (allclose
+    costs ~25 us, this ~1, at every simulated reading)."""
+    return all(abs(x - y) <= 1e-8 + 1e-5 * abs(y)
+               for x, y in zip(map(float, a), map(float, b), strict=True))
+
+
 def compass_to_math(heading: float) -> float:
     """Compass heading (rad, CW from north) -> math angle (rad, CCW from east)."""
     return float(wrap_angle(np.pi / 2.0 - heading))

@@ -34,7 +34,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from agent.geo import bearing as geo_bearing
-from agent.geo import global_to_relative_bearing, wrap_angle
+from agent.geo import coincident, global_to_relative_bearing, wrap_angle
 
 #: Scheduling slack so that a sensor at the step rate never skips a step to float error.
 _SLACK = 1e-6
@@ -120,7 +120,7 @@ class SimulatedDoa:
             self._next = t + self.period
         own = np.asarray(own_pos, dtype=float)
         truth = np.asarray(truth_pos, dtype=float)
-        if np.allclose(own, truth):
+        if coincident(own, truth):
             return None  # bearing undefined at zero range
         true_global = float(geo_bearing(own, truth))
         angle = global_to_relative_bearing(true_global, heading) if self.relative else true_global

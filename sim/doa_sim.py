@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from agent.geo import bearing as geo_bearing
-from agent.geo import global_to_relative_bearing
+from agent.geo import coincident, global_to_relative_bearing
 from agent.krakensdr import format_line as kraken_line
 from agent.netdoa import format_line as net_line
 
@@ -56,7 +56,7 @@ class SimReading:
 def simulate(t: float, own: np.ndarray, heading: float, target: np.ndarray, sigma_deg: float,
              rng: np.random.Generator, array_offset_deg: float = 0.0) -> SimReading | None:
     """The noisy reading of an array at ``own`` (heading compass rad) of ``target`` (pure)."""
-    if np.allclose(own, target):
+    if coincident(own, target):
         return None
     rel = global_to_relative_bearing(float(geo_bearing(own, target)), heading)
     hull = (math.degrees(rel) + sigma_deg * rng.standard_normal()) % 360.0

@@ -77,3 +77,15 @@ def test_ecef_to_geodetic_at_pole():
     la, _lo, hh = geo.ecef_to_geodetic(geo.geodetic_to_ecef(90.0, 0.0, 50.0))
     assert la == pytest.approx(90.0)
     assert hh == pytest.approx(50.0, abs=1e-3)
+
+
+def test_coincident_decides_as_numpy_allclose_did():
+    # the simulated sensor's "no bearing at zero range": the plain-float test must give
+    # the same answer as np.allclose (the readings, and so the replays, stay the same)
+    rng = np.random.default_rng(0)
+    for _ in range(5000):
+        a = rng.normal(size=2) * 10 ** rng.uniform(-9, 3)
+        b = a + rng.normal(size=2) * 10 ** rng.uniform(-12, 1) * (rng.random() < 0.7)
+        assert geo.coincident(a, b) == np.allclose(a, b)
+    assert geo.coincident((1.0, 2.0), np.array([1.0, 2.0]))
+    assert not geo.coincident((1.0, 2.0), (1.0, float("nan")))

@@ -99,8 +99,22 @@ def _numeric(v: Any, ndim: int) -> bool:
     return isinstance(v, (list, tuple)) and all(_numeric(x, ndim - 1) for x in v)
 
 
+def _finite_floats(v: Any, shape: tuple[int, ...]) -> bool:
+    """Whether ``v`` is a list (of lists) of exactly ``shape`` holding only finite
+    Python floats: what msgpack decodes, checked without numpy's per-call costs."""
+    if type(v) is not list or len(v) != shape[0]:
+        return False
+    if len(shape) == 1:
+        return all(type(x) is float and x - x == 0.0 for x in v)  # inf - inf, nan: nan
+    return all(_finite_floats(x, shape[1:]) for x in v)
+
+
 def small_vector(name: str, v: Any, shape: tuple[int, ...]) -> np.ndarray:
     """A small fixed-shape float64 array (finite), read-only."""
+    if _finite_floats(v, shape):  # a decoded message: no need for the general checks
+        a = np.array(v, dtype=np.float64)
+        a.setflags(write=False)
+        return a
     try:
         a = np.array(v, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as e:

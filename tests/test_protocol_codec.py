@@ -169,6 +169,9 @@ BAD = {
     "mean nan": _mutate("mean", [math.nan, 0.0], examples()[4]),
     "mean strings": _mutate("mean", ["1.5", "2"], examples()[4]),
     "cov bool": _mutate("cov", [[True, 0.0], [0.0, 1.0]], examples()[4]),
+    "cov inf": _mutate("cov", [[math.inf, 0.0], [0.0, 1.0]], examples()[4]),  # float fast path
+    "cov ragged": _mutate("cov", [[1.0, 0.0], [1.0]], examples()[4]),
+    "mean three": _mutate("mean", [1.0, 2.0, 3.0], examples()[4]),
     "tiled_mean bin": _mutate("tiled_mean", [b"1", 2.0], examples()[4]),
     "waypoint strings": _mutate("params", {"points": [["1", "2"]]},
                                 VehicleCommand("c", "a1", "waypoints", {"points": [[1, 2]]})),

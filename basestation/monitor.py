@@ -9,7 +9,6 @@ health, liveliness, and the base station's own receive / reject counters.
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -99,12 +98,14 @@ class Monitor:
         """Target position at time ``t`` (interpolated; nearest end if outside; 2 s max)."""
         if not self.truth:
             return None
-        times = [x[0] for x in self.truth]
-        i = bisect.bisect_left(times, t)
+        truth = self.truth
+        i = len(truth)  # bisect_left by a walk from the newest sample (an estimate's time
+        while i > 0 and truth[i - 1][0] >= t:  # is the latest's or just before: ~1 step,
+            i -= 1  # where a list of the 300 times per call cost ~1 % of a core at K = 16)
         if i == 0:
             t1, e, n = self.truth[0]
             return (e, n) if t1 - t <= 2.0 else None
-        if i == len(times):
+        if i == len(truth):
             t1, e, n = self.truth[-1]
             return (e, n) if t - t1 <= 2.0 else None
         (ta, ea, na), (tb, eb, nb) = self.truth[i - 1], self.truth[i]

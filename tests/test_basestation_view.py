@@ -49,6 +49,22 @@ def test_error_uses_truth_at_estimate_time() -> None:
         "rx": 7, "drop": 2, "reject": 1}
 
 
+def test_truth_at_interpolates_like_a_bisection_anywhere_in_the_track() -> None:
+    # truth_at walks back from the newest sample; it must agree with the interpolation
+    # at every time, inside, between, on and beyond the samples
+    m = Monitor()
+    for i in range(300):
+        m.on_message("pfleet/t/state", VehicleState(
+            "t", "target", i * 0.2, i * 0.1, 40.0 - i, 0.0, 0.0, 0.0), i * 0.2)
+    for t in (-3.0, -1.0, 0.0, 0.05, 13.3, 30.0, 59.7, 59.8, 59.9, 61.7, 62.0):
+        k = min(max(t / 0.2, 0.0), 299.0)
+        want = None if t < -2.0 or t > 59.8 + 2.0 else (k * 0.1, 40.0 - k)
+        got = m.truth_at(t)
+        assert (got is None) == (want is None), t
+        if want is not None:
+            assert got == pytest.approx(want), t
+
+
 def test_render_shows_rows_errors_and_silent_mark() -> None:
     m = _fleet()
     m.on_reject("pfleet/a9/state", "bad version")

@@ -104,13 +104,14 @@ def _bayes_fleet(n):
     return fs
 
 
-def _dense_product(f, payloads):
-    """The reference: own x the geometric mean of the densified messages, normalised,
-    floored (for one message the paper's own x message)."""
+def _dense_product(f, payloads, n=None):
+    """The reference: own x the geometric mean of the densified messages (each raised to
+    1 / n, default their count), normalised, floored (for one message the paper's own x
+    message)."""
     logp = np.log(f.probabilities)
     for idx, probs in payloads:
         m = f.densify(np.asarray(idx, np.int64), np.asarray(probs, np.float64))
-        logp += np.log(m.ravel()) / len(payloads)
+        logp += np.log(m.ravel()) / (n or len(payloads))
     w = np.exp(logp - logp.max())
     return np.maximum(w / w.sum(), f.floor)
 
@@ -136,6 +137,30 @@ def test_bayes_batch_equals_the_dense_product(n):
     # the tiles no message lists keep their relative values (one common scale)
     ratio = got[~listed & (old > 1e-200)] / old[~listed & (old > 1e-200)]
     np.testing.assert_allclose(ratio, ratio[0], rtol=1e-12)
+
+
+def test_bayes_staggered_messages_fuse_like_simultaneous_ones():
+    """Live, the peers' 2 Hz messages land in different steps: each must count 1 / n of
+    a product (n = the peers heard within ``peer_window_steps``), as when all n land in
+    one step, or the grid takes n products per gossip period (measured: the K = 16
+    loopback's grid collapsed onto one tile, 12-28 m, against 4.3 m replayed)."""
+    fs = _bayes_fleet(4)
+    f, payloads = fs[0], [g.consensus_payload() for g in fs[1:]]
+    for j, pl in enumerate(payloads):  # one a step: a steady fleet of 3 peers
+        f.predict(np.zeros(2))
+        f.apply_consensus_batch([(f"a{j}", pl)])
+    f.predict(np.zeros(2))
+    expected = _dense_product(f, payloads[:1], n=3)
+    assert f.apply_consensus_batch([("a0", payloads[0])]) == [None]
+    big = expected > 1e-12
+    np.testing.assert_allclose(f.probabilities[big], expected[big], rtol=1e-9)
+    # a peer not heard for the window no longer counts: alone again, a full product
+    for _ in range(f.peer_window_steps):
+        f.predict(np.zeros(2))
+    expected = _dense_product(f, payloads[:1])
+    f.apply_consensus_batch([("a0", payloads[0])])
+    big = expected > 1e-12
+    np.testing.assert_allclose(f.probabilities[big], expected[big], rtol=1e-9)
 
 
 def test_bayes_the_same_message_n_times_counts_once():

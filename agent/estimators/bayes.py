@@ -67,6 +67,7 @@ class HexBayesFilter:
         fusion: str = "product",
         sparsify_rel: float = 1e-6,
         floor: float = 1e-300,
+        peer_window_steps: int = 10,
     ) -> None:
         if fusion not in FUSIONS:
             raise ValueError(f"unknown fusion {fusion!r}; one of {FUSIONS}")
@@ -92,6 +93,9 @@ class HexBayesFilter:
         self._lambda_max: float | None = None
         self._dropout = False
         self.underflow_recoveries = 0
+        self._k = 0  # predict calls: the filter's clock
+        self.peer_window_steps = max(1, int(peer_window_steps))
+        self._heard: dict[str, int] = {}  # sender -> step of its last tile message
 
     # -- helpers --------------------------------------------------------------------
     def _diffuse(self, p: np.ndarray) -> None:
@@ -129,6 +133,7 @@ class HexBayesFilter:
     def predict(self, agent_pos: np.ndarray) -> None:
         """Diffusion (the motion model); channel estimates diffuse alongside."""
         as_point(agent_pos, "agent_pos")
+        self._k += 1
         self._diffuse(self._p)
         for c in self._channels.values():
             self._diffuse(c)
@@ -216,12 +221,18 @@ class HexBayesFilter:
         return self._from_sums(v)
 
     def apply_consensus_batch(self, messages) -> list[EstimatorInputError | None]:
-        """One product per step with the step's n tile messages (``fusion="product"``).
+        """One product per step with the step's tile messages (``fusion="product"``).
 
-        ``p_new ∝ p · (prod_j m_j)^(1/n)``: the own grid times the geometric mean of the
-        messages (for ``n = 1`` the paper's product ``p · m``). Multiplying all n in
-        would count the information the neighbours share (they fuse each other) n times
-        per step, which makes the grid overconfident as K grows (docs/performance.md).
+        ``p_new ∝ p · (prod_j m_j)^(1/n)``, n = the larger of the step's message count
+        and the number of peers heard within the last ``peer_window_steps`` steps (1 s
+        at 10 Hz): the own grid times the geometric mean of the messages, one product's
+        worth per gossip period however the peers' messages fall into steps (for one
+        peer the paper's product ``p · m``). Multiplying all n in would count the
+        information the neighbours share (they fuse each other) n times per period, which
+        makes the grid overconfident as K grows (docs/performance.md); so would an
+        exponent of 1 / (messages of this step) live, where the peers' 2 Hz messages
+        land in different steps (in replay they share one): the K = 16 loopback's grid
+        then collapsed onto one tile (12-28 m; 4.8 m with this rule).
         Message j lists tiles ``I_j`` with probabilities ``pi_j``; densified, every other
         tile holds ``f_j`` (:meth:`densify`), so up to normalisation ``m_j = g_j`` with
         ``g_j = max(pi_jx, floor) / f_j`` on ``I_j`` and 1 elsewhere, and only the union
@@ -236,6 +247,10 @@ class HexBayesFilter:
         errors, parsed = validate_each(messages, self._received)
         if not parsed:
             return errors
+        for (sender, _), err in zip(messages, errors, strict=True):
+            if err is None:
+                self._heard[sender] = self._k
+        n = max(len(parsed), self._peers_heard())
         p = self._p.ravel()  # a view: updated in place
         mo, co = self._moments(p)
         mom = [self._message_moments(i, q) for i, q in parsed]
@@ -246,12 +261,14 @@ class HexBayesFilter:
                                for i, q in parsed])
         if len(parsed) == 1:
             tiles, log_g = idx, logr  # a message's indices are unique (validated)
+            if n > 1:
+                log_g = log_g / n
         else:  # mean log-ratio per tile; O(n) only as zeroed scratch, no arithmetic
             hit = np.zeros(self.grid.n, dtype=bool)
             hit[idx] = True
             tiles = np.flatnonzero(hit)
             log_g = np.bincount(idx, weights=logr, minlength=self.grid.n)[tiles]
-            log_g /= len(parsed)
+            log_g /= n
         pu = p[tiles]
         rest = max(float(p.sum()) - float(pu.sum()), 0.0)  # mass of the unlisted tiles
         logu = np.log(pu) + log_g
@@ -265,6 +282,13 @@ class HexBayesFilter:
         np.maximum(p, self.floor, out=p)
         self._lambda_max = lam
         return errors
+
+    def _peers_heard(self) -> int:
+        """Senders of a tile message within the last ``peer_window_steps`` steps."""
+        old = self._k - self.peer_window_steps
+        for s in [s for s, k in self._heard.items() if k <= old]:
+            del self._heard[s]
+        return len(self._heard)
 
     def set_dropout(self, active: bool) -> None:
         self._dropout = bool(active)

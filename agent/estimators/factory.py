@@ -37,6 +37,8 @@ all kinds
 ``diffusion``      None               per-step diffusion coefficient a; None -> r_max^2/(54 s^2)
 ``sparsify_rel``   1e-6               tiles sent: p >= sparsify_rel * max p (0 sends all)
 ``floor``          1e-300             probability floor (underflow guard)
+``peer_window_s``  1.0                "product": peers heard within this long set the
+                                      geometric mean's n (one product per gossip period)
 =================  =================  ==========================================================
 """
 
@@ -67,6 +69,7 @@ FUSED_DEFAULTS: dict[str, Any] = {"history_s": 20.0, "bearings_per_msg": None,
                                   "fuse_every_s": 0.4}
 BAYES_DEFAULTS: dict[str, Any] = {
     "fusion": "product", "diffusion": None, "sparsify_rel": 1e-6, "floor": 1e-300,
+    "peer_window_s": 1.0,
 }
 
 _CHOICES = {
@@ -76,7 +79,7 @@ _CHOICES = {
 _INTS = {"M", "M_j", "bearings_per_msg"}
 _POSITIVE = {"sigma_deg", "v_max", "dt", "r_max_factor", "r_max", "tile_side", "M", "M_j",
              "spread_lambda0", "floor", "history_s", "bearings_per_msg", "accel_sigma",
-             "fuse_every_s"}
+             "fuse_every_s", "peer_window_s"}
 _NONNEGATIVE = {"spread_pad", "diffusion", "sparsify_rel", "velocity_tau"}
 
 
@@ -163,7 +166,7 @@ def make_estimator(
         return HexBayesFilter(
             area, rng, sigma=sigma, r_max=p["r_max"], tile_side=p["tile_side"],
             diffusion=p["diffusion"], fusion=p["fusion"], sparsify_rel=p["sparsify_rel"],
-            floor=p["floor"],
+            floor=p["floor"], peer_window_steps=max(1, round(p["peer_window_s"] / p["dt"])),
         )
     if kind == "pf-fused":
         return FusedParticleFilter(

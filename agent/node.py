@@ -21,7 +21,7 @@ vehicle commands run on a worker (:mod:`agent.commands`). The loop:
 A ``target`` process runs the same loop with a core that never steps (it holds the
 mission): state, commands, health. Rates and the datum are the applied mission's (the
 timers are re-timed when one applies); until there is one the agent steps (not ready)
-at 10 Hz, publishes state (east/north 0, lat/lon true) at 5 Hz and health at 1 Hz,
+at 10 Hz, publishes state (east/north 0, lat/lon true, marked stale) at 5 Hz and health at 1 Hz,
 refuses vehicle commands and waits.
 The loop, the publisher cache, counters, rate limiters, the log and shutdown are the
 process shell's (:class:`protocol.shell.Process`); this module is the agent's mail
@@ -33,6 +33,7 @@ by the monotonic clock, so a system-clock step changes nothing); the core gets
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 from contextlib import ExitStack
@@ -439,6 +440,12 @@ class AgentNode(Process):
     def _state(self, t_ns: int) -> None:
         own = self._own_state_msg(t_ns)
         if own is not None:
+            if self.frame is None and not own.stale:
+                # no mission, no datum: east/north are placeholders (0, 0), lat/lon true.
+                # Marked stale, so that nobody takes them for a position: a target's
+                # (0, 0) taken as truth by the simulated receivers gave a bearing 40
+                # degrees off, which stranded both agents' pf-fused ~19 m away
+                own = dataclasses.replace(own, stale=True)
             self._publish(self.keys.state(self.id), own, t_ns)
 
     def _health(self, t_ns: int) -> None:

@@ -87,6 +87,10 @@ def replay(
             feed(core, keys, rec.topic, rec.message, t)
 
 
+#: sensor kinds whose bearings come from a driver through the shell (recorded as such)
+REAL_SENSOR_KINDS = ("driver", "krakensdr", "net")
+
+
 def recorded_config(path: str | os.PathLike) -> AgentConfig | None:
     """The vehicle config a log's core ran with (its ``local/{id}/config`` record), or
     None for logs without one (older runs, ``pfleet generate``)."""
@@ -96,6 +100,12 @@ def recorded_config(path: str | os.PathLike) -> AgentConfig | None:
         parts = rec.topic.split("/")
         if len(parts) == 3 and parts[0] == "local" and parts[2] == LOCAL_CONFIG:
             if isinstance(rec.data, dict):
-                return parse_config({**rec.data, "mavlink": {"endpoint": "replay"}})
+                doc = {**rec.data, "mavlink": {"endpoint": "replay"}}
+                sensor = doc.get("sensor")
+                if isinstance(sensor, dict) and sensor.get("kind") in REAL_SENSOR_KINDS:
+                    # the core only simulates bearings or takes the shell's; a real
+                    # driver's settings are not recorded (nor needed: its readings are)
+                    doc["sensor"] = {**sensor, "kind": "none"}
+                return parse_config(doc)
             return None
     return None

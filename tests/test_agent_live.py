@@ -246,8 +246,14 @@ def fleet(tmp_path_factory) -> Iterator[tuple[Fleet, Probe]]:
             waiting = probe.next_health("a2", 20.0)
             assert waiting.mission == {} and waiting.filters == {}
             assert waiting.counters.get("steps", 0) == 0
+            # ... and its states, without a datum, go out stale (east/north placeholders)
+            probe.wait(lambda: "a2" in probe.states, 10.0, "a state of a2")
+            assert probe.states["a2"].stale
             ack = probe.mission("a2", _mission(1), 20.0)
             assert ack.ok and ack.detail == "mission live v1 applied at the next step", ack
+            probe.states.pop("a2")
+            probe.wait(lambda: "a2" in probe.states and not probe.states["a2"].stale, 10.0,
+                       "a fresh state of a2 under its mission")
             probe.wait(lambda: all((a, "pf") in probe.estimates for a in ("a1", "a2")), 20.0,
                        "first estimates of both agents")
             yield f, probe

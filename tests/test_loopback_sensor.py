@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import sim.missions
-from agent.config import load_config, parse_config
-from agent.replaylog import replay
+from agent.config import parse_config
+from agent.replaylog import recorded_config, replay
 from basestation.layout import with_agents
 from protocol.log import read_log
 from protocol.messages import Bearing, Health
@@ -115,9 +115,12 @@ def test_loopback_with_the_krakensdr_driver_tracks_within_the_simulated_bound(tm
             # (a brief stale spell of its own, e.g. at start under load, is not a1's doing)
             used = [r.message.time for r in bearings]
             assert any(t_stop + 2.5 < t < t_cont - 0.2 for t in used), c
-    # the recorded run replays bit for bit (bearings at their own time and pose)
+    # the recorded run replays bit for bit (bearings at their own time and pose), from
+    # the config the log recorded, as `pfleet replay --as-recorded` does (it had failed
+    # on a real sensor's settings, which are not recorded)
     path = run / "a1.mcap"
-    cfg = load_config(run / "config" / "a1.toml")
+    cfg = recorded_config(path)
+    assert cfg is not None and cfg.sensor.kind == "none"
     rec = [r.message for r in read_log(path, topics=["pfleet/a1/filter/pf/estimate"])]
     outs = [o for o in replay(path, cfg) if o.ready]
     assert len(rec) == len(outs) > 100

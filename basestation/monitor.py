@@ -77,7 +77,7 @@ class Monitor:
             self.first_heard.setdefault(msg.vehicle, now)
             if msg.vehicle == self.target or (self.target is None and msg.role == "target"):
                 self.target = msg.vehicle
-                if not self.truth or msg.time > self.truth[-1][0]:
+                if not msg.stale and (not self.truth or msg.time > self.truth[-1][0]):
                     self.truth.append((msg.time, msg.east, msg.north))
         elif isinstance(msg, Estimate):
             self.estimates[(msg.agent, msg.filter)] = EstimateRow(

@@ -54,7 +54,8 @@ def _truth(paths: list[Path], target: str, keys: Keys) -> tuple[list[float], lis
             continue
         pts = sorted((r.message.time, r.message.east, r.message.north)
                      for r in read_log(p, [keys.state(target)])
-                     if isinstance(r.message, VehicleState))
+                     if isinstance(r.message, VehicleState)
+                     and not r.message.stale)  # no datum yet, or old autopilot data
         if pts:
             return [x[0] for x in pts], pts
     return [], []

@@ -3,7 +3,8 @@
 Everything is recomputed from the MCAP logs of the run directory, so the summary can
 be checked against (and regenerated from) the logs:
 
-* ground truth: the target's published states (``<target>.mcap``, else ``base.mcap``);
+* ground truth: the target's published states that are not stale (``<target>.mcap``,
+  else ``base.mcap``);
 * per agent and filter (``<agent>.mcap``): the estimates the agent published; error =
   distance of the estimate's ``mean`` (and ``tiled_mean``) from the truth at the
   estimate's time (linear interpolation); ``rmse`` / ``max_error`` over the estimates

@@ -40,6 +40,21 @@ def test_link_and_sim_find_each_other(tmp_path, sim_listens: bool) -> None:
         assert s.satellites == 12
 
 
+def test_a_position_heard_before_the_frame_is_placed_once_the_frame_arrives(tmp_path):
+    # before a mission a link has no datum (east/north 0); the latest position must not
+    # keep that placeholder once the mission's frame is set (a target's (0, 0) went out
+    # as its position for a moment, and a simulated bearing came 40 degrees off)
+    port = free_udp_port()
+    lat, lon = FRAME.to_latlon(25.0, -40.0)
+    with Sim(f"udpout:127.0.0.1:{port}", tmp_path / "sim.log", lat=lat, lon=lon), \
+            VehicleLink(f"udpin:127.0.0.1:{port}", None) as link:
+        s = wait_for(lambda: (st := link.state()) and st.fix_type == 3 and st, 5.0)
+        assert s and (s.east, s.north) == (0.0, 0.0)
+        link.frame = FRAME
+        s = link.state()
+        assert (s.east, s.north) == pytest.approx((25.0, -40.0), abs=0.05)
+
+
 def test_goto_reaches_acceptance_radius(tmp_path) -> None:
     with sim_and_link(tmp_path / "sim.log", *FAST, sysid=1, stream_hz=20) as (_sim, link):
         assert link.wait_state(5.0) is not None

@@ -90,6 +90,7 @@ class VehicleLink:
         self._mission_inbox: queue.Queue | None = None
         self._fields: dict[str, float | int | str | bool] = {}
         self._state: VehicleState | None = None
+        self._state_frame: LocalFrame | None = None  # the frame _state was placed in
         self._hb_time = 0.0
         self._was_stale = True
         self._next_hb_out = 0.0
@@ -140,8 +141,15 @@ class VehicleLink:
         with self._lock:
             s = self._state
             hb = self._hb_time
+            built = self._state_frame
         if s is None:
             return None
+        frame = self.frame
+        if frame is not built:  # placed before the mission's datum arrived: place it now
+            # (its (0, 0) placeholder had gone out as the target's position, and the
+            # simulated receivers gave a bearing 40 degrees off from it)
+            e, n = frame.to_local(s.lat, s.lon) if frame is not None else (0.0, 0.0)
+            s = replace(s, east=float(e), north=float(n))
         now = time.monotonic()
         stale = (now - hb > self.stale_after_s) or (now - s.position_time > self.stale_after_s)
         return replace(s, stale=stale, heartbeat_time=hb)
@@ -481,8 +489,10 @@ class VehicleLink:
             self.counters.inc("bad_position")
             return
         # no frame (no mission yet): east/north 0, lat/lon true
-        e, n = self.frame.to_local(lat, lon) if self.frame is not None else (0.0, 0.0)
+        frame = self.frame
+        e, n = frame.to_local(lat, lon) if frame is not None else (0.0, 0.0)
         with self._lock:
+            self._state_frame = frame
             f = self._fields
             if msg.hdg != 65535 and "yaw" not in f:
                 f["heading"] = math.radians(msg.hdg / 100.0)

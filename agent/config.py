@@ -31,6 +31,8 @@ from typing import Any
 ROLES = ("agent", "target")
 ZENOH_MODES = ("peer", "client", "router")
 SENSOR_KINDS = ("simulated", "driver", "krakensdr", "net", "none")
+#: sensor kinds whose bearings a driver gives the shell (the core takes them as they come)
+DRIVER_SENSOR_KINDS = ("driver", "krakensdr", "net")
 #: ids and prefix segments become Zenoh key chunks (protocol/keys.py: <= 64)
 _NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _MISSING = object()

@@ -45,7 +45,7 @@ import numpy as np
 from agent.applied import describe
 from agent.bounds import Bounds, bounds_for, violation
 from agent.commands import CommandRunner
-from agent.config import AgentConfig, core_document
+from agent.config import DRIVER_SENSOR_KINDS, AgentConfig, core_document
 from agent.core import AgentCore, StepOutput
 from agent.doa_shell import RealSensor
 from agent.feed import (
@@ -537,7 +537,7 @@ class AgentNode(Process):
         stack.callback(self._runner.close)
         self.missions.start(self.clock.now_ns())
         self._use_frame()  # a target's cached mission applies at once
-        if cfg.is_agent and cfg.sensor.kind in ("driver", "krakensdr", "net"):
+        if cfg.is_agent and cfg.sensor.kind in DRIVER_SENSOR_KINDS:
             # the pose history is sized for the default 10 Hz step (a mission may differ)
             self._sensor = RealSensor(cfg.sensor)
             stack.callback(self._sensor.close)

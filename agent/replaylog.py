@@ -87,14 +87,10 @@ def replay(
             feed(core, keys, rec.topic, rec.message, t)
 
 
-#: sensor kinds whose bearings come from a driver through the shell (recorded as such)
-REAL_SENSOR_KINDS = ("driver", "krakensdr", "net")
-
-
 def recorded_config(path: str | os.PathLike) -> AgentConfig | None:
     """The vehicle config a log's core ran with (its ``local/{id}/config`` record), or
     None for logs without one (older runs, ``pfleet generate``)."""
-    from agent.config import parse_config
+    from agent.config import DRIVER_SENSOR_KINDS, parse_config
 
     for rec in read_log(path):
         parts = rec.topic.split("/")
@@ -102,7 +98,7 @@ def recorded_config(path: str | os.PathLike) -> AgentConfig | None:
             if isinstance(rec.data, dict):
                 doc = {**rec.data, "mavlink": {"endpoint": "replay"}}
                 sensor = doc.get("sensor")
-                if isinstance(sensor, dict) and sensor.get("kind") in REAL_SENSOR_KINDS:
+                if isinstance(sensor, dict) and sensor.get("kind") in DRIVER_SENSOR_KINDS:
                     # the core only simulates bearings or takes the shell's; a real
                     # driver's settings are not recorded (nor needed: its readings are)
                     doc["sensor"] = {**sensor, "kind": "none"}

@@ -148,7 +148,7 @@ def bulk_array(
         raise MessageError(f"{name}: expected shape {shape}, got {v.shape}")
     if not min_rows <= v.shape[0] <= max_rows:
         raise MessageError(f"{name}: {v.shape[0]} rows, allowed {min_rows}..{max_rows}")
-    target = np.dtype(dtype)
+    target = BULK_DTYPES[dtype]
     if v.dtype.kind not in "biuf" or v.dtype.kind == "b":
         raise MessageError(f"{name}: expected a numeric array, got dtype {v.dtype}")
     if target.kind == "f":
@@ -172,6 +172,10 @@ def bulk_array(
         a = a.copy()
     a.setflags(write=False)
     return a
+
+
+#: the bulk dtypes by wire name
+BULK_DTYPES = {name: np.dtype(name) for name in ("<f4", "<u4")}
 
 
 def _views_bytes(a: np.ndarray) -> bool:

@@ -15,6 +15,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from ._check import BULK_DTYPES
 from .errors import MessageError
 from .limits import (
     MAX_ARRAY_LEN,
@@ -30,16 +31,17 @@ from .scan import scan
 SCHEMA_VERSION = 2
 #: Schema versions ``decode`` accepts (v2 adds the signed-command fields; README.md).
 SUPPORTED_VERSIONS = frozenset({1, 2})
-_DTYPES = {"<f4": 4, "<u4": 4}
 _FIELDS = {cls: dataclasses.fields(cls) for cls in MESSAGE_TYPES.values()}  # type: ignore[arg-type]
-#: per type, (name, bulk dtype or None, required) of each field: from_wire's hot loop
+#: per type, (name, bulk dtype or None, required) of each field: to_wire's and
+#: from_wire's loops
 _SPECS = {cls: tuple((f.name, f.metadata.get("bulk"),
                       f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
                      for f in fields) for cls, fields in _FIELDS.items()}
 
 
 def _array_to_wire(a: np.ndarray, dtype: str) -> dict[str, Any]:
-    a = np.ascontiguousarray(a, dtype=np.dtype(dtype))
+    # a message's bulk arrays are C-contiguous arrays of their dtype already
+    # (protocol._check.bulk_array): tobytes() is the C-order data with no cast
     return {"dtype": dtype, "shape": list(a.shape), "data": a.tobytes()}
 
 
@@ -58,9 +60,11 @@ def _array_from_wire(name: str, w: Any, dtype: str) -> np.ndarray:
     n = 1
     for s in shape:
         n *= s
-    if n * _DTYPES[dtype] != len(data):
+    dt = BULK_DTYPES[dtype]
+    if n * dt.itemsize != len(data):
         raise MessageError(f"{name}: {len(data)} bytes do not match shape {shape}")
-    return np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape)
+    a = np.frombuffer(data, dtype=dt)
+    return a if len(shape) == 1 else a.reshape(shape)
 
 
 def _value_to_wire(v: Any) -> Any:
@@ -74,12 +78,13 @@ def _value_to_wire(v: Any) -> Any:
 def to_wire(msg: Message) -> dict[str, Any]:
     """The msgpack-ready map of a message (envelope included)."""
     out: dict[str, Any] = {"v": SCHEMA_VERSION, "t": msg.TYPE}
-    for f in _FIELDS[type(msg)]:
-        v = getattr(msg, f.name)
-        dt = f.metadata.get("bulk")
-        if dt and v is None:  # an optional bulk field not set: absent from the wire
-            continue
-        out[f.name] = _array_to_wire(v, dt) if dt else _value_to_wire(v)
+    for name, dt, _ in _SPECS[type(msg)]:
+        v = getattr(msg, name)
+        if dt:
+            if v is not None:  # an optional bulk field not set: absent from the wire
+                out[name] = _array_to_wire(v, dt)
+        else:
+            out[name] = _value_to_wire(v)
     return out
 
 

@@ -328,3 +328,28 @@ def test_tile_indices_in_any_order_are_valid_only_duplicates_are_not():
     d = {**to_wire(tile_message(3)), "indices": {
         "dtype": "<u4", "shape": [3], "data": np.array([5, 1, 3], "<u4").tobytes()}}
     assert decode(_pack(d)).indices.tolist() == [5, 1, 3]
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0.0], [np.inf, 0.0], [-np.inf, 0.0],
+                                 [np.inf, -np.inf]], ids=["nan", "inf", "-inf", "inf-inf"])
+def test_an_array_already_of_its_dtype_is_still_checked_for_finite_values(bad):
+    """A float32 array of the right shape (what gossip builds and what decode yields:
+    no cast is needed) is still checked for its values: NaN, either infinity and both
+    together must all be refused, built in code or decoded from the wire."""
+    p = np.array([bad, [1.0, 2.0]], dtype="<f4")
+    with pytest.raises(MessageError, match="not finite"):
+        ParticleSubset("a1", "pf", 1.0, p, 2)
+    wire = {**to_wire(particle_subset(1)), "particles": {
+        "dtype": "<f4", "shape": [2, 2], "data": p.tobytes()}}
+    with pytest.raises(MessageError, match="not finite"):
+        decode(_pack(wire))
+
+
+def test_a_non_contiguous_array_of_its_dtype_is_made_contiguous():
+    """encode writes a bulk array's bytes as they are (no re-cast): what makes that right
+    is that a message only ever holds C-contiguous arrays of their dtype."""
+    p = np.zeros((4, 2), dtype="<f4")[::2]
+    m = ParticleSubset("a1", "pf", 1.0, p, 2)
+    assert m.particles.flags.c_contiguous and not m.particles.flags.writeable
+    assert decode(encode(m)) == m
+

@@ -20,7 +20,10 @@ same machine load:
   (``Inbox.wait_urgent``, at most the shell's ``idle_wait_s`` = 0.1 s, what the issue
   calls "applies within a bounded latency"), so a woken loop's hand-off (timed here
   with ``Inbox.wait``, as ``enqueued_to_loop``) is not on the path that matters.
-  Split: payload draw, message + encode, put, put -> enqueued, enqueued -> loop.
+  Split: payload draw, message + encode, put, put -> enqueued, enqueued -> loop;
+* **codec floor**: the same PF-100 wire map packed with msgpack, put, unpacked and its
+  array viewed in the callback, with no message object, validation or inbox: the least
+  any Python codec adds to ``bare`` (``codec_floor_over_bare``).
 
 Kinds: PF subset of 100 and of 1,000 particles (M = 2,000 / 5,000) and a Bayes tile
 message (the filter after 20 bearing updates, sparsified as the estimator sends it).
@@ -40,13 +43,14 @@ from collections.abc import Callable
 from importlib import metadata
 from typing import Any
 
+import msgpack
 import numpy as np
 import zenoh
 
 from agent.estimators import Area, make_estimator
 from agent.feed import consensus_payload
 from agent.publish import gossip_message
-from protocol.codec import decode, encode
+from protocol.codec import decode, encode, to_wire
 from protocol.inbox import Inbox
 from protocol.keys import Keys
 from protocol.mesh import Mesh
@@ -101,6 +105,59 @@ class _Bare:
     def close(self) -> None:
         self._pub.undeclare()
         self._sub.undeclare()
+
+
+class _Floor:
+    """The least a Python codec can do on the same ping: the PF-100 message's wire map
+    (a fresh time, the particle bytes) packed, put, and on arrival unpacked and the array
+    viewed, with no message object, no validation and no inbox. What separates it from
+    ``bare`` is msgpack and the payload copy; what separates ``transport`` from it is
+    pfleet's message, validation and enqueue (docs/performance.md, "Transport")."""
+
+    def __init__(self, pub: zenoh.Session, sub: zenoh.Session, wire: dict) -> None:
+        self._got = threading.Event()
+        self._t = [0]
+        self._wire = dict(wire)
+        self._particles = np.frombuffer(wire["particles"]["data"], "<f4").reshape(-1, 2)
+
+        def cb(sample: zenoh.Sample) -> None:
+            d = msgpack.unpackb(sample.payload.to_bytes())
+            np.frombuffer(d["particles"]["data"], "<f4")
+            self._t[0] = time.time_ns()
+            self._got.set()
+
+        self._sub = sub.declare_subscriber("bench/floor", cb)
+        self._pub = pub.declare_publisher("bench/floor")
+
+    def ping(self, i: int) -> int:
+        self._got.clear()
+        t0 = time.time_ns()
+        w = self._wire
+        w["time"] = float(i)
+        w["particles"] = {"dtype": "<f4", "shape": [len(self._particles), 2],
+                          "data": self._particles.tobytes()}
+        self._pub.put(msgpack.packb(w))
+        if not self._got.wait(2.0):
+            raise RuntimeError("floor message lost")
+        return self._t[0] - t0
+
+    def close(self) -> None:
+        self._pub.undeclare()
+        self._sub.undeclare()
+
+
+def bench_floor(bare: _Bare, floor: _Floor, n: int) -> dict[str, list[int]]:
+    """``n`` codec-floor pings, each right after a bare one (ns)."""
+    out: dict[str, list[int]] = {"bare": [], "floor": []}
+    for i in range(n + 10):
+        t_bare = bare.ping()
+        time.sleep(0.002)
+        t_floor = floor.ping(i)
+        time.sleep(0.002)
+        if i >= 10:
+            out["bare"].append(t_bare)
+            out["floor"].append(t_floor)
+    return out
 
 
 SPLIT = ("payload", "message_encode", "put", "put_to_enqueued", "enqueued_to_loop")
@@ -231,6 +288,10 @@ def run(n: int = 300) -> dict:
                 a, b, bare, keys.particles("a1", f"pf{m_j}"), est_a.consensus_payload,
                 lambda i, p, e=est_a, k=f"pf{m_j}": gossip_message(e, "a1", k, float(i), p),
                 lambda m, e=est_b: e.apply_consensus(m.sender, consensus_payload(m)), n)
+        floor = _Floor(a.session, b.session, to_wire(subset(100)(0)))
+        time.sleep(0.3)
+        floor_run = bench_floor(bare, floor, n)
+        floor.close()
         kinds["bayes"] = bench_interleaved(
             a, b, bare, keys.tiles("a1", "bayes"), bayes_a.consensus_payload,
             lambda i, p: gossip_message(bayes_a, "a1", "bayes", float(i), p),
@@ -250,11 +311,16 @@ def run(n: int = 300) -> dict:
         out[f"{name}_split_median_us"] = {k: _median_us(f[k]) for k in SPLIT}
     out["pf100_transport_over_bare"] = (out["pf100_transport_median_us"]
                                         / out["pf100_bare_median_us"])
+    out["codec_floor_median_us"] = _median_us(floor_run["floor"])
+    out["codec_floor_bare_median_us"] = _median_us(floor_run["bare"])
+    out["codec_floor_over_bare"] = (out["codec_floor_median_us"]
+                                    / out["codec_floor_bare_median_us"])
     out["goal_met"] = out["pf100_transport_over_bare"] <= GOAL_TRANSPORT_OVER_BARE
     out["stages_median_us"] = {k: _median_us(v) for k, v in stages.items()}
     out["sizes_bytes"] = sizes
     out["bayes_tiles"] = int(bayes_a.grid.n)
     out["_raw"] = kinds  # for the table; dropped from --json
+    out["_raw_floor"] = floor_run
     return out
 
 
@@ -269,6 +335,11 @@ def _print(r: dict) -> None:
             print(f"  {name + ' ' + k:<40} {_stats(f[k])}")
         split = ", ".join(f"{k} {v:.0f}" for k, v in r[f"{name}_split_median_us"].items())
         print(f"  {'':<40} transport split (median us): {split}")
+    fl = r["_raw_floor"]
+    print(f"  {'bare (codec-floor run)':<40} {_stats(fl['bare'])}")
+    print(f"  {'codec floor (msgpack, no validation)':<40} {_stats(fl['floor'])}")
+    print(f"Codec floor / bare (same run): {r['codec_floor_over_bare']:.2f}: the least any "
+          "Python codec adds")
     print(f"PF-100 transport / bare (same run): {r['pf100_transport_over_bare']:.2f} "
           f"(goal <= {r['goal_transport_over_bare']}: {'met' if r['goal_met'] else 'NOT met'})")
     print("In-process stages (same messages, no network, median us):")
@@ -291,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     r = run(args.n)
     if args.json:
         r.pop("_raw")
+        r.pop("_raw_floor")
         print(json.dumps(r, indent=2))
     else:
         _print(r)

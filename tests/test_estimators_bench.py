@@ -46,8 +46,11 @@ def test_bench_mesh_json_over_real_zenoh(capsys):
     assert bench_cli.main(["mesh", "--n", "3", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     for key in ("bare_median_us", "pf100_transport_median_us", "pf100_apply_median_us",
-                "pf100_e2e_median_us", "bayes_transport_median_us"):
+                "pf100_e2e_median_us", "bayes_transport_median_us", "codec_floor_median_us",
+                "codec_floor_bare_median_us"):
         assert r[key] > 0
+    assert r["codec_floor_over_bare"] == pytest.approx(
+        r["codec_floor_median_us"] / r["codec_floor_bare_median_us"])
     split = r["pf100_split_median_us"]
     assert set(split) == set(bench_mesh.SPLIT)
     assert r["pf100_e2e_median_us"] >= r["pf100_apply_median_us"]

@@ -81,7 +81,7 @@ from protocol.messages import (
 )
 from protocol.peers import PeerWatch
 from protocol.shell import Process, RateLimiter, Timer
-from protocol.topics import LOCAL_CONFIG, LOCAL_LIVELINESS
+from protocol.topics import LOCAL_AUTOPILOT_REBOOT, LOCAL_CONFIG, LOCAL_LIVELINESS
 
 log = logging.getLogger("pfleet.agent")
 
@@ -147,6 +147,7 @@ class AgentNode(Process):
         self._runner: CommandRunner | None = None
         self._sensor: RealSensor | None = None
         self._last_state: Any = None
+        self._reboots = 0  # autopilot reboots seen (VehicleLink)
         self.peers = PeerWatch(self.id, self.keys, lambda name, data, t_ns: self._record(
             local_topic(self.id, name), data, t_ns))
         self._step_timer: Timer | None = None
@@ -348,10 +349,13 @@ class AgentNode(Process):
         if st is None:
             return None
         self._last_state = st
+        if st.reboots > self._reboots:
+            self._autopilot_rebooted(st.reboots, t_ns)
         return VehicleState(
             self.id, self.role, t_ns / 1e9, st.east, st.north, st.lat, st.lon, st.heading,
             st.vel_east, st.vel_north, int(st.fix_type), bool(st.stale),
             mode=str(st.mode)[:32], armed=bool(st.armed),
+            autopilot_reboots=int(st.reboots),
         )
 
     def _lost_link(self, t_ns: int) -> None:
@@ -372,6 +376,19 @@ class AgentNode(Process):
             self._runner.forget_done()  # the base station's re-send resumes the plan
             self._runner.submit(VehicleCommand(f"{_LOST_LINK_ID}{self._lost.events}", self.id,
                                                "station_keep", {}))
+
+    def _autopilot_rebooted(self, reboots: int, t_ns: int) -> None:
+        """The autopilot restarted under us (its clock went back): it is disarmed in HOLD.
+        Finished commands are forgotten, so the base station's re-send of the current one
+        (it sees ``autopilot_reboots`` grow in our state) runs it again; nothing here
+        re-arms the vehicle on its own (docs/faults.md)."""
+        self.counters.inc("autopilot.reboots", reboots - self._reboots)
+        self._reboots = reboots
+        self._record(local_topic(self.id, LOCAL_AUTOPILOT_REBOOT), {"reboots": reboots}, t_ns)
+        log.warning("%s %s: the autopilot rebooted (%d since start): waiting for the base "
+                    "station to send the current command again", self.role, self.id, reboots)
+        if self._runner is not None:
+            self._runner.forget_done()
 
     def _set_pose_stale(self, stale: bool, t_ns: int) -> None:
         """The autopilot link went stale or fresh: recorded (a core input) and applied."""

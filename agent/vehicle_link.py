@@ -25,7 +25,8 @@ auto_arm=True)``
 ``.state() -> VehicleState | None``
     Latest snapshot (local east/north, lat/lon, compass heading rad, ground velocity,
     GPS fix type and satellites, armed, mode, mission seq, timestamps) or None before the
-    first position. ``stale`` is True when no heartbeat or no position arrived for
+    first position; ``reboots`` counts autopilot reboots (its ``time_boot_ms`` went back
+    by more than 1 s). ``stale`` is True when no heartbeat or no position arrived for
     ``stale_after_s``; it clears by itself when the vehicle comes back (stream rates are
     then re-requested at once; they are also re-sent every ``stream_refresh_s`` because
     other ground stations on the link overwrite them).

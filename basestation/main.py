@@ -202,6 +202,7 @@ class BaseStation(Process):
             self.tracker.on_ack(msg, now)
         elif kind == "state":
             self.tracker.on_state_latlon(msg.vehicle, msg.lat, msg.lon)
+            self.tracker.on_autopilot_reboots(msg.vehicle, msg.autopilot_reboots, now)
         elif (kind == "cmd/link" and isinstance(msg, LinkCommand)
               and not self._unverified("link", item, msg)):
             self._external_link(msg, now)

@@ -17,7 +17,9 @@ station's command logic on top of it:
   has its current mission and command re-sent at once, acknowledged or not; a
   restarted one resumes its plan where the mission clock is (:func:`basestation.plan.
   resume`: the command nominally running now, cut to what is left of it), not from the
-  start of the command it was on;
+  start of the command it was on; so does a vehicle whose VehicleState reports one
+  more autopilot reboot (``autopilot_reboots``: its node kept running, its autopilot came
+  back disarmed in HOLD; docs/faults.md);
 * link commands (dropout on schedule or on demand) go to every agent they concern, and
   a re-send carries the *remaining* duration, so a late receiver does not extend the
   window; they expire at the end of their window.
@@ -242,6 +244,7 @@ class CommandTracker:
         self.progress = {v.id: VehicleProgress(plan_commands(v)) for v in mission.vehicles}
         self._nominal: dict[tuple[str, str], float | None] = {}  # (vehicle, command id)
         self.alive: dict[str, bool] = {}
+        self._reboots: dict[str, int] = {}  # vehicle -> autopilot reboots last reported
         self.refusals: dict[str, str] = {}  # vehicle -> last refusal of its current command
         self._seq = itertools.count(1)
         self._scheduled = list(mission.dropouts)
@@ -360,16 +363,36 @@ class CommandTracker:
         was = self.alive.get(vehicle)
         self.alive[vehicle] = alive
         if alive and was is False and vehicle in self.progress:
-            self.outbox.reset(vehicle)  # restarted: mission + current command again ...
-            if self.started is not None:  # ... resumed where the mission clock is
-                v = self.mission.vehicle(vehicle)
-                p = self.progress[vehicle]
-                i, cmd, start = resume(p.commands, v.start, self.mission_time(now))
-                if (i, cmd) != (p.index, p.current or p.commands[p.index]):
-                    self._start_command(vehicle, i, cmd=cmd, start=start)
+            self._reboots.pop(vehicle, None)  # a new process counts from 0 again
+            self._restarted(vehicle, now)
         if alive and vehicle in self.progress:
-            for e in self.outbox.pending(vehicle):
-                e.last_sent = None  # send now rather than at the next resend slot
+            self._send_pending_now(vehicle)
+
+    def on_autopilot_reboots(self, vehicle: str, reboots: int, now: float) -> None:
+        """A vehicle's count of autopilot reboots (its VehicleState): when it grows, the
+        autopilot came back disarmed in HOLD with its node still running, and is sent its
+        mission and current command again, as after a restart of the node."""
+        last = self._reboots.get(vehicle)
+        self._reboots[vehicle] = reboots
+        if last is not None and reboots > last and vehicle in self.progress:
+            self.outbox.log.append(f"{vehicle}: autopilot rebooted: mission and current "
+                                   "command sent again")
+            self._restarted(vehicle, now)
+            self._send_pending_now(vehicle)
+
+    def _restarted(self, vehicle: str, now: float) -> None:
+        """Mission + current command again, resumed where the mission clock is."""
+        self.outbox.reset(vehicle)
+        if self.started is not None:
+            v = self.mission.vehicle(vehicle)
+            p = self.progress[vehicle]
+            i, cmd, start = resume(p.commands, v.start, self.mission_time(now))
+            if (i, cmd) != (p.index, p.current or p.commands[p.index]):
+                self._start_command(vehicle, i, cmd=cmd, start=start)
+
+    def _send_pending_now(self, vehicle: str) -> None:
+        for e in self.outbox.pending(vehicle):
+            e.last_sent = None  # send now rather than at the next resend slot
 
     def inject(self, spec: dict[str, Any], now: float, source: str = "operator") -> list[str]:
         """Apply a link spec now (validated dict of conventions.md); the command ids sent."""

@@ -113,6 +113,9 @@ class VehicleState(Message):
     stale: bool = False  # autopilot data older than the node's freshness limit
     mode: str = ""  # autopilot flight mode name, e.g. "GUIDED" ("" = unknown)
     armed: bool = False
+    #: autopilot reboots the node has seen since it started (its clock went back); the
+    #: base station re-sends the mission and the current command when it grows
+    autopilot_reboots: int = 0
 
     def __post_init__(self) -> None:
         self._set("vehicle", c.ident("vehicle", self.vehicle))
@@ -125,6 +128,8 @@ class VehicleState(Message):
         self._set("stale", c.boolean("stale", self.stale))
         self._set("mode", c.text("mode", self.mode, 32))
         self._set("armed", c.boolean("armed", self.armed))
+        self._set("autopilot_reboots", c.integer("autopilot_reboots", self.autopilot_reboots,
+                                                 0, 2**31 - 1))
 
 
 @dataclass(frozen=True, eq=False)

@@ -21,6 +21,7 @@ name                direction    payload
 ``peer``            output       a real outage seen by ``protocol/peers.py`` (its names)
 ``transport``       output       a Zenoh session opened / closed (``protocol/peers.py``)
 ``lost_link``       output       the lost-link action started / ended (``agent/lostlink.py``)
+``autopilot_reboot`` output      ``{"reboots": n}`` the autopilot's clock went back
 ``refused``         output       a command or message refused (``agent/security.py``)
 ``config``          (replay)     what the core runs with of the vehicle config, at start
                                  (``agent.config.core_document``)
@@ -44,6 +45,7 @@ LOCAL_REJECT = "reject"
 LOCAL_MISSION_APPLIED = "mission_applied"
 LOCAL_LIVELINESS = "liveliness"
 LOCAL_CONFIG = "config"
+LOCAL_AUTOPILOT_REBOOT = "autopilot_reboot"
 #: The base station's local topics.
 BASE_LIVELINESS = "local/liveliness"
 BASE_REJECTED = "local/rejected"

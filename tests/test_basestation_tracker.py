@@ -83,6 +83,38 @@ def test_restart_via_liveliness_resends_current_mission_and_command() -> None:
     assert not tr.mission_acked("a2")
 
 
+def test_an_autopilot_reboot_resends_current_mission_and_command() -> None:
+    """A vehicle's ``autopilot_reboots`` growing (its node still running, its autopilot
+    back disarmed in HOLD) is handled as a restart: mission and current command again.
+    The first report, a repeated count and a count that restarts from 0 with a new node
+    process (its liveliness came back) send nothing."""
+    tr = _tr(sim.missions.load(1), t0=0.0, version=7)
+    for k, m in tr.tick(0.0):
+        cid = m.command_id if isinstance(m, VehicleCommand) else f"{m.mission_id}.v7"
+        tr.on_ack(CommandAck(cid, k.split("/")[1], True), 0.1)
+    tr.on_alive("a2", True, 0.2)
+    tr.on_autopilot_reboots("a2", 0, 0.3)
+    tr.on_autopilot_reboots("a2", 0, 1.0)
+    assert tr.tick(5.0) == []
+    tr.on_autopilot_reboots("a2", 1, 6.0)
+    again = tr.tick(6.0)
+    assert sorted(type(m).__name__ for _, m in again) == ["Mission", "VehicleCommand"]
+    assert all(k.startswith("pfleet/a2/") for k, _ in again)
+    assert any("a2: autopilot rebooted" in line for line in tr.outbox.log)
+    for _, m in again:
+        cid = m.command_id if isinstance(m, VehicleCommand) else f"{m.mission_id}.v7"
+        tr.on_ack(CommandAck(cid, "a2", True), 6.1)
+    tr.on_autopilot_reboots("a2", 1, 6.5)  # the same count again: nothing new
+    assert tr.tick(12.0) == []
+    tr.on_alive("a2", False, 13.0)
+    tr.on_alive("a2", True, 14.0)  # a new node process: its count starts from 0
+    for _, m in tr.tick(14.0):
+        cid = m.command_id if isinstance(m, VehicleCommand) else f"{m.mission_id}.v7"
+        tr.on_ack(CommandAck(cid, "a2", True), 14.1)
+    tr.on_autopilot_reboots("a2", 0, 14.2)
+    assert tr.tick(20.0) == []
+
+
 def test_late_vehicle_gets_commands_as_soon_as_it_appears() -> None:
     tr = _tr(sim.missions.load(1), t0=0.0, resend_s=10.0)
     tr.tick(0.0)

@@ -165,3 +165,29 @@ def test_refused_and_invalid_commands_have_clear_outcomes(tmp_path, caplog) -> N
         assert not bad.ok and bad.result == "invalid"
         assert link.set_mode("NOSUCHMODE").result == "invalid"
         assert link.stop().ok
+
+
+def test_an_autopilot_restarted_on_the_same_endpoint_is_counted_as_a_reboot(tmp_path) -> None:
+    """A simulator killed and started again on the same endpoint is an autopilot reboot:
+    its clock (``time_boot_ms``) starts from 0, the link counts it (``reboots`` in the
+    state, ``autopilot_reboot`` counter) and sees it disarmed in HOLD again."""
+    port = free_udp_port()
+    ep = f"udpout:127.0.0.1:{port}"
+    with sims() as started:
+        started.append(Sim(ep, tmp_path / "a.log"))
+        link = VehicleLink(f"udpin:127.0.0.1:{port}", FRAME, sysid=1, stale_after_s=2.0,
+                           command_timeout_s=0.3)
+        started.append(link)
+        link.start()
+        assert link.wait_state(5.0) is not None
+        assert link.goto((5.0, 5.0)).ok
+        # the clock has run past the 1 s a reordered message may go back
+        assert wait_for(lambda: link.state().time_boot_ms > 1500, 5.0)
+        assert link.state().armed and link.state().reboots == 0
+        started[0].stop(hard=True)
+        started.append(Sim(ep, tmp_path / "b.log"))
+        s = wait_for(lambda: (st := link.state()) and st.reboots == 1 and not st.stale and st,
+                     8.0)
+        assert s, "the restarted autopilot was not seen as a reboot"
+        assert not s.armed
+        assert link.counters_snapshot().get("autopilot_reboot") == 1

@@ -36,6 +36,9 @@ from agent.mavlink.types import (
 )
 
 log = logging.getLogger("pfleet.vehicle_link")
+#: the autopilot's ``time_boot_ms`` going back by more than this is a reboot (a restarted
+#: autopilot comes up disarmed in HOLD: docs/faults.md); less is taken for reordering
+REBOOT_BACKSTEP_MS = 1000
 
 _MODE_NAMES: dict[int, str] = dict(mavutil.mode_mapping_rover)
 ROVER_MODES: dict[str, int] = {v: k for k, v in _MODE_NAMES.items()}
@@ -92,6 +95,8 @@ class VehicleLink:
         self._state: VehicleState | None = None
         self._state_frame: LocalFrame | None = None  # the frame _state was placed in
         self._hb_time = 0.0
+        self._boot_ms: int | None = None  # the autopilot's clock at the latest position
+        self._reboots = 0  # autopilot reboots seen (time_boot_ms went back)
         self._was_stale = True
         self._next_hb_out = 0.0
         self._next_streams = 0.0
@@ -488,6 +493,14 @@ class VehicleLink:
         if not (-90 < lat < 90 and -180 <= lon <= 180) or (msg.lat == 0 and msg.lon == 0):
             self.counters.inc("bad_position")
             return
+        boot_ms = int(msg.time_boot_ms)
+        if self._boot_ms is not None and boot_ms + REBOOT_BACKSTEP_MS < self._boot_ms:
+            self._reboots += 1
+            self.counters.inc("autopilot_reboot")
+            log.warning("vehicle %s on %s: the autopilot rebooted (its clock went from %d to "
+                        "%d ms)", self.sysid, self.endpoint, self._boot_ms, boot_ms)
+            self._next_streams = 0.0  # a rebooted autopilot streams at its defaults
+        self._boot_ms = boot_ms
         # no frame (no mission yet): east/north 0, lat/lon true
         frame = self.frame
         e, n = frame.to_local(lat, lon) if frame is not None else (0.0, 0.0)
@@ -503,9 +516,9 @@ class VehicleLink:
                 satellites=int(f.get("satellites", 0)), armed=bool(f.get("armed", False)),
                 mode=str(f.get("mode", "UNKNOWN")), custom_mode=int(f.get("custom_mode", -1)),
                 mission_seq=int(f.get("mission_seq", 0)),
-                last_reached_seq=int(f.get("reached", -1)), time_boot_ms=int(msg.time_boot_ms),
+                last_reached_seq=int(f.get("reached", -1)), time_boot_ms=boot_ms,
                 position_time=time.monotonic(), heartbeat_time=self._hb_time,
-                wall_time=time.time(), stale=False)
+                wall_time=time.time(), stale=False, reboots=self._reboots)
 
     def _on_attitude(self, msg) -> None:
         if math.isfinite(msg.yaw):

@@ -33,7 +33,8 @@ class VehicleState:
     north metres) and WGS-84; ``heading`` is compass (rad, clockwise from north, in
     [0, 2 pi)); velocities are over ground in m/s. ``*_time`` fields are
     ``time.monotonic()`` of reception on this machine, ``wall_time`` is ``time.time()``
-    of the last position, ``time_boot_ms`` is the autopilot's own clock.
+    of the last position, ``time_boot_ms`` is the autopilot's own clock; ``reboots``
+    counts the times that clock went back (autopilot reboots) since the link started.
     """
 
     sysid: int
@@ -56,6 +57,8 @@ class VehicleState:
     heartbeat_time: float
     wall_time: float
     stale: bool
+    #: autopilot reboots this link has seen (its ``time_boot_ms`` went back)
+    reboots: int = 0
 
     @property
     def ground_speed(self) -> float:

@@ -82,24 +82,29 @@ def _tile_message(est, sender: str, key: str, t: float) -> Message:
 class _Bare:
     """A bare ``put -> callback`` ping on its own key (the reference figure)."""
 
-    def __init__(self, pub: zenoh.Session, sub: zenoh.Session, size: int) -> None:
+    KEY = "bench/bare"
+
+    def __init__(self, pub: zenoh.Session, sub: zenoh.Session, size: int = 0) -> None:
         self._got = threading.Event()
         self._t = [0]
-
-        def cb(_sample: zenoh.Sample) -> None:
-            self._t[0] = time.time_ns()
-            self._got.set()
-
-        self._sub = sub.declare_subscriber("bench/bare", cb)
-        self._pub = pub.declare_publisher("bench/bare")
+        self._sub = sub.declare_subscriber(self.KEY, self._on_sample)
+        self._pub = pub.declare_publisher(self.KEY)
         self._payload = bytes(size)
 
-    def ping(self) -> int:
+    def _on_sample(self, _sample: zenoh.Sample) -> None:
+        self._t[0] = time.time_ns()
+        self._got.set()
+
+    def _payload_now(self, _i: int) -> bytes:
+        return self._payload
+
+    def ping(self, i: int = 0) -> int:
+        """One message put and waited for; ns from before the payload to the callback."""
         self._got.clear()
         t0 = time.time_ns()
-        self._pub.put(self._payload)
+        self._pub.put(self._payload_now(i))
         if not self._got.wait(2.0):
-            raise RuntimeError("bare message lost")
+            raise RuntimeError(f"{self.KEY} message lost")
         return self._t[0] - t0
 
     def close(self) -> None:
@@ -107,43 +112,31 @@ class _Bare:
         self._sub.undeclare()
 
 
-class _Floor:
+class _Floor(_Bare):
     """The least a Python codec can do on the same ping: the PF-100 message's wire map
     (a fresh time, the particle bytes) packed, put, and on arrival unpacked and the array
     viewed, with no message object, no validation and no inbox. What separates it from
     ``bare`` is msgpack and the payload copy; what separates ``transport`` from it is
     pfleet's message, validation and enqueue (docs/performance.md, "Transport")."""
 
+    KEY = "bench/floor"
+
     def __init__(self, pub: zenoh.Session, sub: zenoh.Session, wire: dict) -> None:
-        self._got = threading.Event()
-        self._t = [0]
         self._wire = dict(wire)
         self._particles = np.frombuffer(wire["particles"]["data"], "<f4").reshape(-1, 2)
+        super().__init__(pub, sub)
 
-        def cb(sample: zenoh.Sample) -> None:
-            d = msgpack.unpackb(sample.payload.to_bytes())
-            np.frombuffer(d["particles"]["data"], "<f4")
-            self._t[0] = time.time_ns()
-            self._got.set()
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        d = msgpack.unpackb(sample.payload.to_bytes())
+        np.frombuffer(d["particles"]["data"], "<f4")
+        super()._on_sample(sample)
 
-        self._sub = sub.declare_subscriber("bench/floor", cb)
-        self._pub = pub.declare_publisher("bench/floor")
-
-    def ping(self, i: int) -> int:
-        self._got.clear()
-        t0 = time.time_ns()
+    def _payload_now(self, i: int) -> bytes:
         w = self._wire
         w["time"] = float(i)
         w["particles"] = {"dtype": "<f4", "shape": [len(self._particles), 2],
                           "data": self._particles.tobytes()}
-        self._pub.put(msgpack.packb(w))
-        if not self._got.wait(2.0):
-            raise RuntimeError("floor message lost")
-        return self._t[0] - t0
-
-    def close(self) -> None:
-        self._pub.undeclare()
-        self._sub.undeclare()
+        return msgpack.packb(w)
 
 
 def bench_floor(bare: _Bare, floor: _Floor, n: int) -> dict[str, list[int]]:

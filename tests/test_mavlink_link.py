@@ -114,16 +114,24 @@ def test_station_keeping_holds_within_radius(tmp_path) -> None:
         assert worst > 0.5 * radius  # it really drifted with the current and came back
 
 
-def test_stale_within_3s_of_kill_and_recovery_on_same_endpoint(tmp_path) -> None:
+def _link_to_a_restartable_sim(started: list, log_path) -> tuple[VehicleLink, str]:
+    """A simulator sending to a free port and a started link listening on it (both
+    closed with ``started``, a :func:`sims` list); returns the link and the simulator's
+    endpoint, to start another simulator on after killing this one."""
     port = free_udp_port()
     ep = f"udpout:127.0.0.1:{port}"
+    started.append(Sim(ep, log_path))
+    link = VehicleLink(f"udpin:127.0.0.1:{port}", FRAME, sysid=1, stale_after_s=2.0,
+                       command_timeout_s=0.3)
+    started.append(link)  # closed with the simulators
+    link.start()
+    assert link.wait_state(5.0) is not None
+    return link, ep
+
+
+def test_stale_within_3s_of_kill_and_recovery_on_same_endpoint(tmp_path) -> None:
     with sims() as started:
-        started.append(Sim(ep, tmp_path / "a.log"))
-        link = VehicleLink(f"udpin:127.0.0.1:{port}", FRAME, sysid=1, stale_after_s=2.0,
-                           command_timeout_s=0.3)
-        started.append(link)  # closed with the simulators
-        link.start()
-        assert link.wait_state(5.0) is not None
+        link, ep = _link_to_a_restartable_sim(started, tmp_path / "a.log")
         started[0].stop(hard=True)
         t_kill = time.monotonic()
         assert wait_for(lambda: link.state().stale, 3.0, 0.02), "not stale 3 s after the kill"
@@ -171,15 +179,8 @@ def test_an_autopilot_restarted_on_the_same_endpoint_is_counted_as_a_reboot(tmp_
     """A simulator killed and started again on the same endpoint is an autopilot reboot:
     its clock (``time_boot_ms``) starts from 0, the link counts it (``reboots`` in the
     state, ``autopilot_reboot`` counter) and sees it disarmed in HOLD again."""
-    port = free_udp_port()
-    ep = f"udpout:127.0.0.1:{port}"
     with sims() as started:
-        started.append(Sim(ep, tmp_path / "a.log"))
-        link = VehicleLink(f"udpin:127.0.0.1:{port}", FRAME, sysid=1, stale_after_s=2.0,
-                           command_timeout_s=0.3)
-        started.append(link)
-        link.start()
-        assert link.wait_state(5.0) is not None
+        link, ep = _link_to_a_restartable_sim(started, tmp_path / "a.log")
         assert link.goto((5.0, 5.0)).ok
         # the clock has run past the 1 s a reordered message may go back
         assert wait_for(lambda: link.state().time_boot_ms > 1500, 5.0)

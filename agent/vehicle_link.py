@@ -15,7 +15,7 @@ auto_arm=True)``
     ``/dev/ttyUSB0,921600``). ``frame``: the mission's :class:`agent.geo.LocalFrame`.
     ``sysid``: the autopilot's system id (None: lock onto the first autopilot heartbeat).
     ``source_system`` defaults to the vehicle's sysid (MAVLink's companion-computer
-    convention); we are component 191 (MAV_COMP_ID_ONBOARD_COMPUTER) and send HEARTBEAT
+    convention; with ``sysid=None`` the autopilot's, taken at lock-on); we are component 191 (MAV_COMP_ID_ONBOARD_COMPUTER) and send HEARTBEAT
     at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER.
 ``.start(timeout_s=10.0, wait=True) -> VehicleLink``
     Opens the endpoint, starts the I/O thread, waits for the autopilot's heartbeat;

@@ -6,6 +6,7 @@ import math
 import time
 
 import pytest
+from pymavlink import mavutil
 
 from agent.vehicle_link import VehicleLink, Waypoint
 from tests.test_mavlink_support import (
@@ -14,6 +15,7 @@ from tests.test_mavlink_support import (
     Sim,
     dist,
     free_udp_port,
+    heartbeat_bytes,
     sim_and_link,
     sims,
     wait_for,
@@ -192,3 +194,34 @@ def test_an_autopilot_restarted_on_the_same_endpoint_is_counted_as_a_reboot(tmp_
         assert s, "the restarted autopilot was not seen as a reboot"
         assert not s.armed
         assert link.counters_snapshot().get("autopilot_reboot") == 1
+
+
+def _source_system_after_lock_on(port: int, link: VehicleLink, sysid: int = 7) -> int | None:
+    """A hand-made autopilot ``sysid`` on ``udpin:port`` answers the link's heartbeats;
+    returns the source system of the first link heartbeat sent after its lock-on."""
+    ap = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=sysid)
+    try:
+        link.start(wait=False)
+        deadline = time.monotonic() + 8.0
+        while time.monotonic() < deadline:
+            msg = ap.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if msg is None:
+                continue
+            if link.target_sysid == sysid:  # locked on; the next heartbeat is sent after it
+                nxt = ap.recv_match(type="HEARTBEAT", blocking=True, timeout=2.0)
+                return None if nxt is None else nxt.get_srcSystem()
+            ap.write(heartbeat_bytes(sysid))  # udpin answers the address it heard from
+        return None
+    finally:
+        link.close()
+        ap.close()
+
+
+def test_a_link_takes_the_autopilots_sysid_as_source_unless_told_one() -> None:
+    port = free_udp_port()
+    link = VehicleLink(f"udpout:127.0.0.1:{port}", FRAME)
+    assert _source_system_after_lock_on(port, link) == 7  # companion-computer convention
+    assert link.source_system == 7
+    port = free_udp_port()
+    link = VehicleLink(f"udpout:127.0.0.1:{port}", FRAME, source_system=1)
+    assert _source_system_after_lock_on(port, link) == 1  # explicit 1 kept (was overridden)

@@ -66,6 +66,8 @@ class VehicleLink:
         self.sysid = sysid
         self.compid = compid
         self.source_system = source_system or sysid or 1
+        # only a link told neither takes the autopilot's sysid as its own at lock-on
+        self._source_from_vehicle = source_system is None and sysid is None
         self.source_component = source_component
         self.baud = baud
         self.stream_hz = stream_hz
@@ -445,8 +447,8 @@ class VehicleLink:
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
         if self.sysid is None and mtype == "HEARTBEAT" and self._is_vehicle(msg):
             self.sysid = src
-            if self.source_system == 1 and src != 1:
-                self._conn.mav.srcSystem = src
+            if self._source_from_vehicle:
+                self.source_system = self._conn.mav.srcSystem = src
             log.info("%s: locked onto autopilot sysid %d", self.endpoint, src)
         if src != self.sysid:
             self.counters.inc("other_sysid")

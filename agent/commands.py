@@ -65,7 +65,7 @@ def execute(link: Any, frame: LocalFrame, cmd: VehicleCommand) -> tuple[bool, st
                 pts.append(Waypoint(float(e), float(n), accept_radius=radius))
             else:
                 pts.append(Waypoint(float(q[0]), float(q[1]), accept_radius=radius))
-        out = link.follow_waypoints(pts, speed=speed)
+        out = link.follow_waypoints(pts, speed=speed, loop=bool(p.get("loop", False)))
     elif cmd.kind == "stop":
         out = link.stop()
     elif cmd.kind == "mode":

@@ -15,8 +15,9 @@ auto_arm=True)``
     ``/dev/ttyUSB0,921600``). ``frame``: the mission's :class:`agent.geo.LocalFrame`.
     ``sysid``: the autopilot's system id (None: lock onto the first autopilot heartbeat).
     ``source_system`` defaults to the vehicle's sysid (MAVLink's companion-computer
-    convention; with ``sysid=None`` the autopilot's, taken at lock-on); we are component 191 (MAV_COMP_ID_ONBOARD_COMPUTER) and send HEARTBEAT
-    at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER.
+    convention; with ``sysid=None`` the autopilot's, taken at lock-on); we are component
+    191 (MAV_COMP_ID_ONBOARD_COMPUTER) and send HEARTBEAT at 1 Hz as
+    MAV_TYPE_ONBOARD_CONTROLLER.
 ``.start(timeout_s=10.0, wait=True) -> VehicleLink``
     Opens the endpoint, starts the I/O thread, waits for the autopilot's heartbeat;
     :class:`VehicleLinkTimeout` (a ``TimeoutError``) names the endpoint. ``wait=False``
@@ -39,9 +40,10 @@ auto_arm=True)``
     Uploads [home, NAV_LOITER_UNLIM(point, radius)] and starts it (AUTO). Real
     ArduPilot Rover loiters within its LOIT_RADIUS parameter, the simulator honours
     ``radius``.
-``.follow_waypoints(waypoints, speed=None) -> CommandOutcome``
+``.follow_waypoints(waypoints, speed=None, loop=False) -> CommandOutcome``
     ``waypoints``: :class:`Waypoint` (east, north, hold_s, accept_radius) or (east, north)
-    tuples; uploaded as a mission (with DO_CHANGE_SPEED first if ``speed``) and started.
+    tuples; uploaded as a mission (with DO_CHANGE_SPEED first if ``speed``, and a DO_JUMP
+    back to the first waypoint, forever, if ``loop``) and started.
 ``.stop() -> CommandOutcome``: HOLD (thrust off). ``.set_mode(name)``, ``.arm(bool)``.
 ``.counters_snapshot() -> dict[str, int]``
     ``messages``, ``bad_data``, ``bad_crc``, ``bad_signature``, ``other_sysid``,

@@ -76,6 +76,12 @@ class ItemKind(IntEnum):
     WAYPOINT = 16  # MAV_CMD_NAV_WAYPOINT
     LOITER_UNLIM = 17  # MAV_CMD_NAV_LOITER_UNLIM
     CHANGE_SPEED = 178  # MAV_CMD_DO_CHANGE_SPEED
+    JUMP = 177  # MAV_CMD_DO_JUMP
+
+
+#: jumps taken in one step without reaching a navigation item (ArduPilot's
+#: AP_Mission::get_next_cmd gives up after 64): a mission of jumps only stalls, not hangs
+MAX_JUMPS_PER_STEP = 64
 
 
 @dataclass(frozen=True)
@@ -169,6 +175,10 @@ class MissionItem:
     """LOITER_UNLIM: station-keeping radius (None: ``loiter_radius``)."""
     speed: float | None = None
     """CHANGE_SPEED: new cruise speed, m/s."""
+    jump_to: int = 0
+    """JUMP: index of the item to continue at (0 = the first item of the mission)."""
+    repeat: int = -1
+    """JUMP: times the jump is taken before the mission goes on past it; -1 = forever."""
 
 
 @dataclass(frozen=True)
@@ -229,6 +239,7 @@ class _Mission:
     index: int = 0
     reached_at: float | None = None
     done: bool = False
+    jumps: dict[int, int] = field(default_factory=dict)  # JUMP item index -> times taken
 
 
 class Autopilot:
@@ -277,6 +288,7 @@ class Autopilot:
             m = self.mission
             if m.done or m.index >= len(m.items):
                 m.index = 0
+                m.jumps.clear()
             m.done = False
             m.reached_at = None
         return True
@@ -321,6 +333,7 @@ class Autopilot:
             return False
         self.set_mode(Mode.AUTO)
         self.mission.index, self.mission.done, self.mission.reached_at = first, False, None
+        self.mission.jumps.clear()
         self._loiter = None
         return True
 
@@ -408,6 +421,7 @@ class Autopilot:
 
     def _navigate_mission(self, events: list[Event]) -> tuple[tuple[float, float] | None, float]:
         m, p, s, t = self.mission, self.params, self.state, self.state.time_s
+        jumps = 0
         while not m.done:
             if m.index >= len(m.items):
                 m.done = True
@@ -421,6 +435,18 @@ class Autopilot:
                 if item.speed is not None:
                     self.set_speed(item.speed)
                 self._advance(events)
+                continue
+            if item.kind == ItemKind.JUMP:
+                taken = m.jumps.get(m.index, 0)
+                if item.repeat >= 0 and taken >= item.repeat:
+                    self._advance(events)
+                    continue
+                jumps += 1
+                if jumps > MAX_JUMPS_PER_STEP:
+                    return None, 0.0  # jumps only, no item to drive to: stop where it is
+                m.jumps[m.index] = taken + 1
+                m.index, m.reached_at, self._loiter = item.jump_to, None, None
+                events.append(Event("current", m.index, t))
                 continue
             if m.reached_at is None:
                 radius = item.accept_radius or p.wp_radius

@@ -8,7 +8,9 @@ import time
 import pytest
 from pymavlink import mavutil
 
+from agent.commands import execute
 from agent.vehicle_link import VehicleLink, Waypoint
+from protocol import VehicleCommand
 from tests.test_mavlink_support import (
     FAST,
     FRAME,
@@ -97,6 +99,26 @@ def test_three_waypoint_mission_is_flown(tmp_path) -> None:
         assert closest[0] <= 1.5 + 1.5
         assert closest[1] <= 2.0 + 1.5 and closest[2] <= 2.0 + 1.5
         assert {3, 4} <= seen_seq  # MISSION_CURRENT followed the mission
+
+
+def test_a_looped_waypoints_command_is_flown_again_and_again(tmp_path) -> None:
+    cmd = VehicleCommand("c1", "a1", "waypoints", {
+        "points": [[15.0, 0.0], [15.0, 15.0]], "loop": True, "speed": 3.0,
+        "accept_radius": 1.5})
+    with sim_and_link(tmp_path / "sim.log", *FAST, sysid=1, stream_hz=20) as (_sim, link):
+        assert link.wait_state(5.0) is not None
+        ok, detail = execute(link, FRAME, cmd)  # the wire command, as the agent runs it
+        assert ok and "looped" in detail, detail
+        # items: home 0, speed 1, waypoints 2 and 3, DO_JUMP 4 -> 2; reached seqs in order
+        reached: list[int] = []
+        deadline = time.monotonic() + 25
+        while time.monotonic() < deadline and reached.count(3) < 3:
+            r = link.state().last_reached_seq
+            if r in (2, 3) and (not reached or reached[-1] != r):
+                reached.append(r)
+            time.sleep(0.02)
+        assert reached[:6] == [2, 3, 2, 3, 2, 3], reached  # round and round, not HOLD
+        assert link.state().mode == "AUTO"
 
 
 def test_station_keeping_holds_within_radius(tmp_path) -> None:

@@ -78,6 +78,44 @@ def test_mission_hold_time_events_and_done_mode() -> None:
     assert math.hypot(ap.state.east - 0, ap.state.north - 20) < 3.0
 
 
+def _jump_mission(repeat: int) -> Autopilot:
+    p = UsvParams(max_speed=3.0, cruise_speed=3.0, max_accel=2.0, max_decel=2.0,
+                  max_turn_rate_deg=90.0)
+    ap = Autopilot(p, FRAME)
+    ap.load_mission([MissionItem(ItemKind.WAYPOINT, 15, 0, accept_radius=1.0),
+                     MissionItem(ItemKind.WAYPOINT, 15, 15, accept_radius=1.0),
+                     MissionItem(ItemKind.JUMP, jump_to=0, repeat=repeat),
+                     MissionItem(ItemKind.WAYPOINT, 0, 15, accept_radius=1.0)])
+    ap.arm()
+    assert ap.start_mission()
+    return ap
+
+
+def test_a_jump_repeats_its_legs_the_given_times_then_the_mission_goes_on() -> None:
+    events = _fly(_jump_mission(repeat=2), 200)
+    reached = [e.index for e in events if e.kind == "reached"]
+    assert reached == [0, 1, 0, 1, 0, 1, 3]  # two jumps back, then past the jump
+    assert any(e.kind == "mission_done" for e in events)
+
+
+def test_a_jump_repeated_forever_keeps_flying_the_loop() -> None:
+    ap = _jump_mission(repeat=-1)
+    events = _fly(ap, 200)
+    reached = [e.index for e in events if e.kind == "reached"]
+    assert len(reached) >= 8 and set(reached) == {0, 1}  # never past the jump
+    assert not any(e.kind == "mission_done" for e in events)
+    assert ap.mode == Mode.AUTO
+
+
+def test_a_mission_of_jumps_only_stops_instead_of_hanging() -> None:
+    ap = Autopilot(UsvParams(), FRAME)
+    ap.load_mission([MissionItem(ItemKind.JUMP, jump_to=1), MissionItem(ItemKind.JUMP)])
+    ap.arm()
+    assert ap.start_mission()
+    _fly(ap, 5)  # returns: each step gives up after MAX_JUMPS_PER_STEP jumps
+    assert math.hypot(ap.state.east, ap.state.north) < 1e-9
+
+
 def test_station_keeping_holds_radius_against_current() -> None:
     p = UsvParams(current_east=0.2, current_north=-0.1, loiter_radius=5.0, loiter_speed=1.0)
     ap = Autopilot(p, FRAME, east=3.0, north=4.0)
@@ -148,3 +186,24 @@ def test_one_observation_per_state_and_a_new_one_when_the_boat_moves():
     assert moved is not first and moved.time_s == pytest.approx(0.5)
     lat, lon = FRAME.to_latlon(moved.east, moved.north)
     assert (moved.lat, moved.lon) == (lat, lon)
+
+
+def test_an_uploaded_jump_must_point_inside_the_mission() -> None:
+    from agent.mavlink.common import mavlink
+    from sim.vehicle_sim.missions import RawItem, to_mission, validate
+
+    def jump(target: float, times: float) -> RawItem:
+        return RawItem(mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_DO_JUMP,
+                       (target, times, 0.0, 0.0), 0, 0, 0.0)
+
+    count = 4  # home + 3 items
+    assert validate(jump(1, -1), count) == mavlink.MAV_MISSION_ACCEPTED
+    assert validate(jump(3, 2), count) == mavlink.MAV_MISSION_ACCEPTED
+    assert validate(jump(0, -1), count) == mavlink.MAV_MISSION_INVALID_PARAM1  # home
+    assert validate(jump(4, -1), count) == mavlink.MAV_MISSION_INVALID_PARAM1  # past the end
+    assert validate(jump(1.5, -1), count) == mavlink.MAV_MISSION_INVALID_PARAM1
+    assert validate(jump(1, -2), count) == mavlink.MAV_MISSION_INVALID_PARAM2
+    home = RawItem(mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, (0.0,) * 4,
+                   470000000, 80000000, 0.0)
+    (item,) = to_mission([home, jump(1, 5)], FRAME)
+    assert (item.kind, item.jump_to, item.repeat) == (ItemKind.JUMP, 0, 5)

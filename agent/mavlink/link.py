@@ -215,15 +215,17 @@ class VehicleLink:
                                  f"at ({e:.1f}, {n:.1f}) r={radius}")
 
     def follow_waypoints(self, waypoints: Sequence[Waypoint | tuple[float, float]],
-                         speed: float | None = None) -> CommandOutcome:
-        """Upload ``waypoints`` (local frame) as a mission and fly it in AUTO."""
+                         speed: float | None = None, loop: bool = False) -> CommandOutcome:
+        """Upload ``waypoints`` (local frame) as a mission and fly it in AUTO; ``loop``
+        flies them over and over (a DO_JUMP back to the first, forever)."""
         wps = [w if isinstance(w, Waypoint) else Waypoint(float(w[0]), float(w[1]))
                for w in waypoints]
         if not wps or not all(math.isfinite(w.east) and math.isfinite(w.north) for w in wps):
             return self._invalid("follow_waypoints", "need at least one finite waypoint")
         if speed is not None and speed <= 0:
             return self._invalid("follow_waypoints", f"bad speed {speed!r}")
-        return self._fly_mission("follow_waypoints", wps, speed, None, f"{len(wps)} waypoints")
+        what = f"{len(wps)} waypoints" + (", looped" if loop else "")
+        return self._fly_mission("follow_waypoints", wps, speed, None, what, loop)
 
     def stop(self) -> CommandOutcome:
         """Stop driving: switch to HOLD (thrust off; a boat then drifts)."""
@@ -291,12 +293,13 @@ class VehicleLink:
 
     def _fly_mission(self, action: str, wps: list[Waypoint], speed: float | None,
                      loiter: tuple[float, float, float | None] | None,
-                     what: str) -> CommandOutcome:
+                     what: str, loop: bool = False) -> CommandOutcome:
         home = self.frame.to_latlon(0.0, 0.0)
         s = self.state()
         if s is not None:
             home = (s.lat, s.lon)
-        items = waypoint_items(self.frame, (float(home[0]), float(home[1])), wps, speed, loiter)
+        items = waypoint_items(self.frame, (float(home[0]), float(home[1])), wps, speed, loiter,
+                               loop)
 
         def run(steps: list[Step]) -> None:
             steps.append(self._upload(items))

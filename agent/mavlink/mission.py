@@ -29,14 +29,17 @@ class ItemSpec:
 
 def waypoint_items(frame: LocalFrame, home: tuple[float, float],
                    waypoints: Sequence[Waypoint], speed: float | None = None,
-                   loiter: tuple[float, float, float | None] | None = None) -> list[ItemSpec]:
-    """Items [home, (change speed), waypoints..., (loiter-unlimited east, north, radius)]."""
+                   loiter: tuple[float, float, float | None] | None = None,
+                   loop: bool = False) -> list[ItemSpec]:
+    """Items [home, (change speed), waypoints..., (loiter-unlimited east, north, radius)];
+    ``loop`` ends them with DO_JUMP to the first waypoint, repeated forever (-1)."""
     rel = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
     items = [ItemSpec(mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_FRAME_GLOBAL,
                       (0.0, 0.0, 0.0, 0.0), home[0], home[1])]
     if speed is not None:
         items.append(ItemSpec(mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_FRAME_MISSION,
                               (1.0, float(speed), -1.0, 0.0), 0.0, 0.0))
+    first_waypoint = len(items)
     for w in waypoints:
         lat, lon = frame.to_latlon(w.east, w.north)
         items.append(ItemSpec(mavlink.MAV_CMD_NAV_WAYPOINT, rel,
@@ -46,6 +49,9 @@ def waypoint_items(frame: LocalFrame, home: tuple[float, float],
         lat, lon = frame.to_latlon(loiter[0], loiter[1])
         items.append(ItemSpec(mavlink.MAV_CMD_NAV_LOITER_UNLIM, rel,
                               (0.0, 0.0, float(loiter[2] or 0.0), 0.0), float(lat), float(lon)))
+    if loop:
+        items.append(ItemSpec(mavlink.MAV_CMD_DO_JUMP, mavlink.MAV_FRAME_MISSION,
+                              (float(first_waypoint), -1.0, 0.0, 0.0), 0.0, 0.0))
     return items
 
 

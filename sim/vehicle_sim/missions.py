@@ -2,7 +2,8 @@
 
 ArduPilot convention: item 0 is home and is not flown; items 1..N are the mission.
 Accepted commands: NAV_WAYPOINT (param1 hold s, param2 acceptance radius m),
-NAV_LOITER_UNLIM (param3 radius m), DO_CHANGE_SPEED (param2 speed m/s).
+NAV_LOITER_UNLIM (param3 radius m), DO_CHANGE_SPEED (param2 speed m/s), DO_JUMP (param1
+the item's seq to continue at, 1..N; param2 the times to jump, -1 = forever).
 """
 
 from __future__ import annotations
@@ -48,11 +49,19 @@ class Upload:
     retries: int = 0
 
 
-def validate(item: RawItem) -> int:
-    """MAV_MISSION_RESULT for one uploaded item (MAV_MISSION_ACCEPTED if usable)."""
+def validate(item: RawItem, count: int) -> int:
+    """MAV_MISSION_RESULT for one item of an upload of ``count`` items (home included):
+    MAV_MISSION_ACCEPTED if usable."""
     if item.command not in (int(k) for k in ItemKind):
         return mavlink.MAV_MISSION_UNSUPPORTED
     if item.command == ItemKind.CHANGE_SPEED:
+        return mavlink.MAV_MISSION_ACCEPTED
+    if item.command == ItemKind.JUMP:
+        target, times = item.params[0], item.params[1]
+        if not (float(target).is_integer() and 1 <= target < count):
+            return mavlink.MAV_MISSION_INVALID_PARAM1
+        if not (float(times).is_integer() and times >= -1):
+            return mavlink.MAV_MISSION_INVALID_PARAM2
         return mavlink.MAV_MISSION_ACCEPTED
     if item.frame not in GLOBAL_FRAMES:
         return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
@@ -71,6 +80,9 @@ def to_mission(items: list[RawItem], frame: LocalFrame) -> list[MissionItem]:
         p1, p2, p3, _p4 = it.params
         if it.command == ItemKind.CHANGE_SPEED:
             out.append(MissionItem(ItemKind.CHANGE_SPEED, speed=p2 if p2 > 0 else None))
+            continue
+        if it.command == ItemKind.JUMP:  # seq 1 is the mission's item 0
+            out.append(MissionItem(ItemKind.JUMP, jump_to=int(p1) - 1, repeat=int(p2)))
             continue
         e, n = frame.to_local(it.x * 1e-7, it.y * 1e-7)
         if it.command == ItemKind.WAYPOINT:

@@ -343,7 +343,7 @@ class VehicleServer(Process):
             return
         item = from_message(msg)
         # item 0 is home (ArduPilot overwrites it); the others must be usable
-        result = mavlink.MAV_MISSION_ACCEPTED if msg.seq == 0 else validate(item)
+        result = mavlink.MAV_MISSION_ACCEPTED if msg.seq == 0 else validate(item, up.count)
         if result != mavlink.MAV_MISSION_ACCEPTED:
             self.upload = None
             self.counters.inc("mission_rejected")

@@ -56,7 +56,7 @@ from basestation.cli_common import (
 from basestation.monitor import Monitor
 from basestation.tracker import START_TIMEOUT_S, CommandTracker
 from basestation.view import ViewInput, render, tty_frame
-from basestation.web.hook import WebHook, add_web_args
+from basestation.web.hook import WebHook, add_web_args, add_web_script_args
 from protocol import Health, Keys, LinkCommand
 from protocol.disk import add_disk_args, check_disk_args, log_policy, prune_from_args
 from protocol.inbox import Inbox, LivelinessEvent, TransportChange
@@ -105,6 +105,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="events logged to stderr (journald): DEBUG, INFO, WARNING "
                         "(default INFO; WARNING while a tty view owns the terminal)")
     add_web_args(p)
+    add_web_script_args(p)
     add_zenoh_args(p)
     add_security_args(p)
     add_disk_args(p)
@@ -377,7 +378,8 @@ def run(args: argparse.Namespace) -> int:
     got: list[int] = []
     stop = stop_on_signals(got)
     try:  # before the mission clock starts: serving the page costs the mission no time
-        web = WebHook.start(args.web, mission, controls=True, default=args.web_default)
+        web = WebHook.start(args.web, mission, controls=True, default=args.web_default,
+                            fallback=args.web_fallback, url_file=args.web_url_file)
     except (OSError, ValueError) as e:
         print(f"pfleet base: {e}", file=sys.stderr)
         return EXIT_CONFIG

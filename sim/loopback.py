@@ -92,18 +92,8 @@ class Fleet:
     procs: list[Proc] = field(default_factory=list)
     endpoints: dict[str, str] = field(default_factory=dict)
     keys: Path | None = None  # fleet keys directory (None: insecure bench mode)
-
-
-def _port_free(host: str, port: int) -> bool:
-    """Whether ``host:port`` (TCP) can be bound right now by a server (SO_REUSEADDR, as
-    the web view's: a port a stopped server left in TIME_WAIT counts as free)."""
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-    return True
+    web_url_file: Path | None = None  # where the base station writes its page's URL
+    web_url: str | None = None  # the URL last announced
 
 
 def parse_schedule(text: str, agents: list[str]) -> tuple[LinkSpec, ...]:
@@ -246,6 +236,9 @@ def plan(m: Mission, run_dir: Path, seed: int, particles: int | None, view: str,
     base_args = ["base", "--mission", str(mission_file), "--run-dir", str(run_dir),
                  "--listen", fleet.endpoints["base"], "--no-multicast-scouting",
                  "--view", view, "--log-level", log_level, "--web", web]
+    if parse_web(web) is not None:  # it binds what it can and says where (no race here)
+        fleet.web_url_file = logs / "web_url"
+        base_args += ["--web-fallback", "--web-url-file", str(fleet.web_url_file)]
     base_args += (["--insecure"] if keys is None else
                   ["--keys", str(keys), "--state-dir", str(run_dir / "state")])
     for n in [*names, "base"]:
@@ -273,27 +266,25 @@ def _child_env(p: Proc, restart: bool) -> dict[str, str]:
     return env
 
 
-def move_taken_web_port(p: Proc) -> str | None:
-    """Before a restart of the base station: if another program took its web port
-    while it was down (a second fleet on the host), give it a free one, since an address
-    given explicitly must bind or the base station exits. The new URL, or None."""
-    if p.kind != "base" or "--web" not in p.argv[:-1]:
-        return None
-    i = p.argv.index("--web") + 1
-    web = parse_web(p.argv[i])
-    if web is None or _port_free(*web):
-        return None
-    p.argv[i] = f"{web[0]}:{free_port(host=web[0])}"
-    return f"http://{p.argv[i]}/"
+def announce_web(fleet: Fleet) -> None:
+    """Print the web view's URL once the base station serves it, and again if a
+    restarted base station serves elsewhere (another program took its port meanwhile)."""
+    if fleet.web_url_file is None:
+        return
+    try:
+        url = fleet.web_url_file.read_text(encoding="utf-8").strip()
+    except OSError:
+        return  # not serving yet
+    if url and url != fleet.web_url:
+        what = "live web view at" if fleet.web_url is None else "the web view moved to"
+        print(f"pfleet loopback: {what} {url}", flush=True)
+        fleet.web_url = url
 
 
 def start(p: Proc) -> None:
     """Start one child in its own process group, output to its log (or the terminal;
     a restart appends to the log)."""
     restart = p.popen is not None
-    if restart and (url := move_taken_web_port(p)) is not None:
-        print(f"pfleet loopback: the web view's port was taken while the base station "
-              f"was down; it moves to {url}", flush=True)
     out: Any = open(p.log, "ab" if restart else "wb")  # noqa: SIM115 (closed below)
     try:
         stdout = None if p.tty else out
@@ -421,6 +412,7 @@ def supervise(fleet: Fleet, duration: float, stop: threading.Event, restart: str
     ready_by = time.monotonic() + READY_S
     while (not stop.is_set() and time.monotonic() < ready_by
            and not all(c.exists() for c in caches)):
+        announce_web(fleet)
         if restart == "no":
             dead = [p for p in fleet.procs if p.popen is not None and p.popen.poll() is not None]
             if dead:
@@ -434,6 +426,7 @@ def supervise(fleet: Fleet, duration: float, stop: threading.Event, restart: str
     try:
         while not stop.is_set():
             now = time.monotonic()
+            announce_web(fleet)
             if restart == "no":
                 dead = [p for p in fleet.procs
                         if p.popen is not None and p.popen.poll() is not None]
@@ -577,9 +570,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"pfleet loopback: {e}", file=sys.stderr)
         return 2
-    if web is not None and (web[1] == 0 or (args.web is None and not _port_free(*web))):
-        web = (web[0], free_port())  # port 0, or the default one is taken
-    web_arg = "off" if web is None else f"{web[0]}:{web[1]}"
+    web_arg = "off" if web is None else f"{web[0]}:{web[1]}"  # taken: the base moves
     fleet = plan(m, run_dir, args.seed, particles, view, args.duration, args.sensor,
                  args.log_level, args.insecure, web_arg)
     stop = threading.Event()
@@ -588,8 +579,6 @@ def run(args: argparse.Namespace) -> int:
     sensor = "" if args.sensor == "simulated" else f", sensor {args.sensor}"
     print(f"pfleet loopback: {m.name}, {k} agents, {args.duration:g} s{sensor}, run dir "
           f"{run_dir}", flush=True)
-    if web is not None:
-        print(f"pfleet loopback: live web view at http://{web[0]}:{web[1]}/", flush=True)
     injector = None
     if faults:
         injector = FaultInjector(

@@ -11,10 +11,12 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 import tomllib
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +31,7 @@ from agent.mission import load as load_mission
 from basestation.summary import NOT_LINK_DROPS
 from protocol import Estimate, LinkCommand, VehicleState
 from protocol.log import read_log, scan_log
-from sim.loopback import agent_config, parse_schedule, plan, toml_text
+from sim.loopback import Fleet, agent_config, announce_web, parse_schedule, plan, toml_text
 from sim.replay import recorded_mission
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -141,11 +143,12 @@ def _pids(run: Path) -> dict[str, int]:
     return {n: p["pid"] for n, p in info["processes"].items() if p["pid"]}
 
 
-def _start_mission1(run: Path, settle_s: float) -> tuple[subprocess.Popen, dict[str, int]]:
+def _start_mission1(run: Path, settle_s: float,
+                    *extra: str) -> tuple[subprocess.Popen, dict[str, int]]:
     """A 60 s mission-1 loopback fleet, once every process is up and ``settle_s`` later."""
     p = subprocess.Popen(
         [sys.executable, "-m", "pfleet_cli", "loopback", "--mission", "1", "--duration", "60",
-         "--run-dir", str(run), "--view", "none", "--dropout-schedule", "none"],
+         "--run-dir", str(run), "--view", "none", "--dropout-schedule", "none", *extra],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         start_new_session=True)
     deadline = time.time() + 30
@@ -295,7 +298,18 @@ def test_loopback_reports_a_killed_agent_and_stops_everything(tmp_path: Path) ->
 @pytest.mark.integration
 def test_loopback_ctrl_c_stops_everything_and_keeps_the_data(tmp_path: Path) -> None:
     run = tmp_path / "run"
-    p, pids = _start_mission1(run, settle_s=6.0)  # long enough for estimates to be recorded
+    # ... with its web port taken by another program (a second fleet started at the same
+    # moment used to pick the same free port, and one base station exited): it serves on
+    # another port and loopback says which
+    with socket.socket() as taker:
+        taker.bind(("127.0.0.1", 0))
+        taker.listen()
+        taken = taker.getsockname()[1]
+        p, pids = _start_mission1(run, 6.0, "--web", f"127.0.0.1:{taken}")  # 6 s: estimates
+        url = (run / "logs" / "web_url").read_text().strip()
+        assert url.startswith("http://127.0.0.1:") and url != f"http://127.0.0.1:{taken}/"
+        with urllib.request.urlopen(url, timeout=5) as page:
+            assert page.status == 200 and b"<html" in page.read(4096).lower()
     try:
         assert len(pids) == 7
         t_int = time.time()
@@ -306,6 +320,7 @@ def test_loopback_ctrl_c_stops_everything_and_keeps_the_data(tmp_path: Path) -> 
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 130, out + err
+    assert f"pfleet loopback: live web view at {url}" in out
     assert all(_gone(pid) for pid in pids.values()), pids
     s = json.loads((run / "summary.json").read_text())
     assert s["outcome"] == "interrupted" and s["crashed"] == []
@@ -355,26 +370,16 @@ def test_agents_hear_only_their_consensus_neighbours(tmp_path: Path) -> None:
         assert row["consensus_received"] > 0 and row["rejected"] == 0, row
 
 
-def test_a_restarted_base_station_gets_a_free_web_port_if_its_own_was_taken(tmp_path):
-    """It must bind the address it is given or exit: another fleet on the host may have
-    taken the port while it was down (the fault tests beside the others did)."""
-    import socket
 
-    from protocol.ports import free_port
-    from sim.loopback import Proc, move_taken_web_port
-
-    port = free_port()
-    base = Proc("base", ["pfleet", "base", "--web", f"127.0.0.1:{port}", "--view", "none"],
-                tmp_path / "base.log", "base")
-    assert move_taken_web_port(base) is None  # free (a stopped server's TIME_WAIT too)
-    with socket.socket() as taker:
-        taker.bind(("127.0.0.1", port))
-        taker.listen()
-        url = move_taken_web_port(base)
-        new = int(base.argv[3].rsplit(":", 1)[1])
-        assert new != port and url == f"http://127.0.0.1:{new}/"
-        assert base.argv[4:] == ["--view", "none"]
-    off = Proc("base", ["pfleet", "base", "--web", "off"], tmp_path / "b.log", "base")
-    agent = Proc("a1", ["pfleet", "agent", "--web", f"127.0.0.1:{new}"], tmp_path / "a.log",
-                 "agent")
-    assert move_taken_web_port(off) is None and move_taken_web_port(agent) is None
+def test_loopback_announces_the_web_url_once_and_again_when_it_moves(tmp_path, capsys):
+    f = Fleet(mission=None, run_dir=tmp_path,  # type: ignore[arg-type]
+              web_url_file=tmp_path / "web_url")
+    announce_web(f)  # not serving yet: nothing
+    (tmp_path / "web_url").write_text("http://127.0.0.1:8765/\n")
+    announce_web(f)
+    announce_web(f)  # the same: once
+    (tmp_path / "web_url").write_text("http://127.0.0.1:40123/\n")  # a restart moved it
+    announce_web(f)
+    assert capsys.readouterr().out.splitlines() == [
+        "pfleet loopback: live web view at http://127.0.0.1:8765/",
+        "pfleet loopback: the web view moved to http://127.0.0.1:40123/"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 import urllib.error
 import urllib.request
 
@@ -175,6 +176,24 @@ def _post(url: str, body: bytes, headers: dict[str, str]) -> tuple[int, dict]:
 
 
 @pytest.mark.integration
+def test_a_taken_address_fails_unless_fallback_then_the_url_file_says_where(tmp_path):
+    with socket.socket() as taker:
+        taker.bind(("127.0.0.1", 0))
+        taker.listen()
+        where = f"127.0.0.1:{taker.getsockname()[1]}"
+        with pytest.raises(OSError, match="cannot listen"):  # explicit: must bind
+            WebHook.start(where, None, controls=False)
+        url_file = tmp_path / "web_url"
+        hook = WebHook.start(where, None, controls=False, fallback=True, url_file=url_file)
+        try:
+            assert hook.url != f"http://{where}/" and hook.url.startswith("http://127.0.0.1:")
+            assert url_file.read_text() == hook.url + "\n"
+            with urllib.request.urlopen(hook.url, timeout=5) as page:
+                assert page.status == 200
+        finally:
+            hook.close()
+
+
 def test_server_gates_controls_and_answers_through_the_owner():
     """A real server on 127.0.0.1: the owner's loop answers; bad requests never reach it."""
     m = load(MISSION)

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import secrets
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from basestation.monitor import Monitor
@@ -44,6 +46,25 @@ def add_web_args(p: argparse.ArgumentParser, default: str = DEFAULT_WEB) -> None
                    help=f"serve the live web view here (default {default}, or any free port "
                         "if that one is taken; 'off': none; port 0: any free port)")
     p.set_defaults(web_default=default)
+
+
+def add_web_script_args(p: argparse.ArgumentParser) -> None:
+    """``--web-fallback`` and ``--web-url-file``: for scripts that start the process with
+    an address of their own (``pfleet loopback``) and must learn where it serves."""
+    p.add_argument("--web-fallback", action="store_true",
+                   help="if the --web address is taken, serve on a free port instead of "
+                        "exiting (as the default address does)")
+    p.add_argument("--web-url-file", metavar="FILE",
+                   help="write the web view's URL to FILE once it serves (replaced "
+                        "atomically; a script starting this process reads it)")
+
+
+def write_url_file(path: str | Path, url: str) -> None:
+    """``url`` into ``path`` atomically (a reader sees the old content or the new)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(url + "\n", encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def parse_web(text: str) -> tuple[str, int] | None:
@@ -85,10 +106,13 @@ class WebHook:
 
     @classmethod
     def start(cls, where: str | None, mission: Any | None, *, controls: bool,
-              name: str = "pfleet base", default: str = DEFAULT_WEB) -> WebHook | None:
+              name: str = "pfleet base", default: str = DEFAULT_WEB, fallback: bool = False,
+              url_file: str | Path | None = None) -> WebHook | None:
         """Parse ``--web``, start the server, log where it is; None for ``off``.
 
-        An address given explicitly must bind: this waits for it (OSError otherwise).
+        An address given explicitly must bind: this waits for it (OSError otherwise;
+        with ``fallback``, a free port instead). ``url_file``: the URL is written there
+        once served.
         ``where`` None means ``default``, started in the background after
         :data:`BACKGROUND_DELAY_S` (importing aiohttp takes ~0.5 s of the interpreter,
         which must not delay the base station's session and first commands), on a free
@@ -100,18 +124,17 @@ class WebHook:
         hook = cls(None, mission)
         token = secrets.token_urlsafe(16) if controls else ""
         if where is not None:
-            hook._serve(hp, token, controls, name, fallback=False)
+            hook._serve(hp, token, controls, name, fallback, url_file)
         else:
             hook._starter = threading.Thread(target=hook._serve, name="pfleet-web-start",
-                                             args=(hp, token, controls, name, True),
-                                             daemon=True)
+                                             args=(hp, token, controls, name, True, url_file,
+                                                   BACKGROUND_DELAY_S), daemon=True)
             hook._starter.start()
         return hook
 
     def _serve(self, hp: tuple[str, int], token: str, controls: bool, name: str,
-               fallback: bool) -> None:
-        if fallback:
-            time.sleep(BACKGROUND_DELAY_S)
+               fallback: bool, url_file: str | Path | None = None, delay: float = 0.0) -> None:
+        time.sleep(delay)
         from basestation.web.server import WebServer
 
         server = WebServer(hp[0], hp[1], controls=controls, token=token)
@@ -135,6 +158,11 @@ class WebHook:
         else:
             msg += " (read-only)"
         log.warning("%s", msg)  # WARNING: shown even at the quiet log level of a tty view
+        if url_file is not None:
+            try:
+                write_url_file(url_file, url)
+            except OSError as e:  # a full disk costs the script its URL, not the page
+                log.error("%s: cannot write %s: %s", name, url_file, e)
         self.url = url
         self.server = server  # last: the loop uses the server once it is set
 

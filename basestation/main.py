@@ -352,7 +352,12 @@ def run(args: argparse.Namespace) -> int:
         if args.agents is not None:
             mission = with_agents(mission, args.agents)
     except MissionError as e:
-        print(f"pfleet base: {e}", file=sys.stderr)
+        hint = ""
+        if args.mission.strip().isdigit() and not Path(args.mission).exists():
+            hint = (f" (--mission takes a mission file; the paper's mission {args.mission} "
+                    f"ships as sim/missions/mission{args.mission}.toml, and pfleet loopback "
+                    "and generate take its number)")
+        print(f"pfleet base: {e}{hint}", file=sys.stderr)
         return EXIT_CONFIG
     if args.check:
         print(f"{args.mission}: ok (mission {mission.name}: {len(mission.agents)} agent(s), "

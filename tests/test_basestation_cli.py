@@ -171,6 +171,10 @@ def test_bad_mission_and_bad_dropout_args_exit_2(tmp_path: Path) -> None:
     p = _pfleet("base", "--mission", str(bad), "--run-dir", str(tmp_path), "--no-view")
     _, err = p.communicate(timeout=30)
     assert p.returncode == 2 and "vehicles.t.plan[0].speed: expected number in (0, 20]" in err
+    # a number, as loopback takes it: the error says where the paper's file is
+    p = _pfleet("base", "--mission", "1", "--run-dir", str(tmp_path), "--no-view")
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 2 and "ships as sim/missions/mission1.toml" in err, err
     p = _pfleet("dropout", "--for", "3", "--links", "a1-a2")
     _, err = p.communicate(timeout=30)
     assert p.returncode == 2 and "--links[0]" in err

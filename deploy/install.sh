@@ -2,7 +2,7 @@
 # Install or upgrade pfleet into a virtual environment under a fixed prefix.
 #
 #   deploy/install.sh [--prefix DIR] [--source DIR] [--python PYTHON]
-#   deploy/install.sh --keys DIR --id ID [--etc DIR]     (fleet identity only)
+#   deploy/install.sh --keys DIR --id ID [--etc DIR] [--group G]   (fleet identity only)
 #
 # * PREFIX (default /opt/pfleet) gets venv/ and bin/pfleet (a symlink for the units).
 # * Idempotent: the source tree's fingerprint is stored in PREFIX/installed.sha256;
@@ -10,8 +10,11 @@
 # * Upgrades in place: a changed source tree is reinstalled into the same venv.
 # * Needs nothing beyond Python >= 3.11 with venv and the Python package index.
 # * --keys: copy identity ID from a `pfleet keys` directory to ETC/keys (default
-#   /etc/pfleet/keys; directory 0700, keys 0600, owned by root): ca.pem, roster.json,
-#   ID.pem, ID.key, ID.mavlink.key; never ca.key. Installs nothing else.
+#   /etc/pfleet/keys; owned by root, readable by group G only: directory 0750, keys
+#   0640): ca.pem, roster.json, ID.pem, ID.key, ID.mavlink.key; never ca.key. G
+#   (default pfleet) is the group the services run as; as root, the system user and
+#   group pfleet are created if missing (no login, home /var/lib/pfleet). Installs
+#   nothing else.
 set -euo pipefail
 
 prefix=/opt/pfleet
@@ -20,6 +23,7 @@ python=python3
 keys_dir=""
 key_id=""
 etc=/etc/pfleet
+group=pfleet
 
 die() { echo "install.sh: $*" >&2; exit 1; }
 while [ $# -gt 0 ]; do
@@ -30,7 +34,8 @@ while [ $# -gt 0 ]; do
     --keys) keys_dir=${2:?--keys needs a directory}; shift 2 ;;
     --id) key_id=${2:?--id needs an identity}; shift 2 ;;
     --etc) etc=${2:?--etc needs a directory}; shift 2 ;;
-    -h|--help) sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --group) group=${2:?--group needs a group name}; shift 2 ;;
+    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) die "unknown option '$1' (see --help)" ;;
   esac
 done
@@ -40,15 +45,26 @@ if [ -n "$keys_dir" ]; then
   for f in ca.pem roster.json "$key_id.pem" "$key_id.key"; do
     [ -f "$keys_dir/$f" ] || die "no $f in '$keys_dir' (pfleet keys --dir $keys_dir issue $key_id ...)"
   done
-  umask 077
-  install -d -m 700 "$etc/keys"
-  install -m 644 "$keys_dir/ca.pem" "$keys_dir/roster.json" "$keys_dir/$key_id.pem" "$etc/keys/"
-  install -m 600 "$keys_dir/$key_id.key" "$etc/keys/"
-  if [ -f "$keys_dir/$key_id.mavlink.key" ]; then
-    install -m 600 "$keys_dir/$key_id.mavlink.key" "$etc/keys/"
+  if [ "$(id -u)" = 0 ] && [ "$group" = pfleet ] && ! getent passwd pfleet >/dev/null; then
+    # the services' own user (systemd units: User=pfleet), never a login
+    nologin=$(command -v nologin || echo /usr/sbin/nologin)
+    useradd --system --user-group --home-dir /var/lib/pfleet --no-create-home \
+      --shell "$nologin" --comment "pfleet services" pfleet \
+      || die "cannot create the system user pfleet (useradd)"
+    echo "created system user and group pfleet (no login)"
   fi
-  if [ "$(id -u)" = 0 ]; then chown -R root:root "$etc/keys"; fi
-  echo "fleet identity $key_id installed in $etc/keys (root only)"
+  if [ "$(id -u)" = 0 ]; then
+    getent group "$group" >/dev/null || die "no group '$group' (--group names the services' group)"
+  fi
+  umask 077
+  install -d -m 750 "$etc/keys"
+  install -m 644 "$keys_dir/ca.pem" "$keys_dir/roster.json" "$keys_dir/$key_id.pem" "$etc/keys/"
+  install -m 640 "$keys_dir/$key_id.key" "$etc/keys/"
+  if [ -f "$keys_dir/$key_id.mavlink.key" ]; then
+    install -m 640 "$keys_dir/$key_id.mavlink.key" "$etc/keys/"
+  fi
+  if [ "$(id -u)" = 0 ]; then chown -R "root:$group" "$etc/keys"; fi
+  echo "fleet identity $key_id installed in $etc/keys (root, readable by group $group)"
   exit 0
 fi
 

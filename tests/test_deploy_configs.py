@@ -162,14 +162,50 @@ def test_unit_key_fields(name: str) -> None:
         assert "pfleet base --mission /etc/pfleet/mission.toml" in start
     else:
         assert "pfleet agent --config /etc/pfleet/%i.toml" in start
-    assert "--run-dir" in start and "STATE_DIRECTORY" in start
-    assert svc["StateDirectory"] == "pfleet/runs"  # /var/lib/pfleet/runs survives reboots
+    assert "--run-dir" in start and "${STATE_DIRECTORY}/runs/" in start
+    assert svc["StateDirectory"] == "pfleet"  # /var/lib/pfleet survives reboots, pfleet's
+    # not root: its own user, no privileges to gain, the system read-only
+    assert svc["User"] == svc["Group"] == "pfleet"
+    assert svc["NoNewPrivileges"] == "yes" and svc["CapabilityBoundingSet"] == ""
+    assert svc["ProtectSystem"] == "strict" and svc["ProtectHome"] == "yes"
     assert svc["Restart"] == "on-failure"
     assert svc["StandardOutput"] == "journal" and svc["StandardError"] == "journal"
     assert svc["KillSignal"] == "SIGTERM"
     assert 0 < int(svc["TimeoutStopSec"]) <= 10
     assert u["Install"]["WantedBy"] == "multi-user.target"
     assert "network-online.target" in u["Unit"]["After"]
+
+
+def test_everything_the_services_write_lies_in_their_state_directory() -> None:
+    """ProtectSystem=strict leaves only StateDirectory (/var/lib/pfleet) writable: every
+    path a shipped config or unit writes must lie there, or that write fails on the boat."""
+    state = Path("/var/lib/pfleet")
+    for name in ("a1", "a2", "t"):
+        cfg = load_config(DEPLOY / "config" / f"{name}.toml")
+        for path in (cfg.run_dir, cfg.mission_cache_path, cfg.security.state_dir):
+            assert path.is_relative_to(state), (name, path)
+    base = _unit("pfleet-base.service")["Service"]["ExecStart"]
+    (state_dir,) = re.findall(r"--state-dir (\S+)", base)
+    assert Path(state_dir).is_relative_to(state)
+
+
+@pytest.mark.parametrize("name", UNITS)
+def test_units_are_sandboxed(name: str, tmp_path: Path) -> None:
+    """``systemd-analyze security``'s exposure score (0 safe .. 10 unsafe): the units ran
+    as root unsandboxed at 9.6 ("UNSAFE"); 3 keeps them within its "OK" band."""
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze not installed")
+    unit = tmp_path / name.replace("@", "@x")
+    unit.write_text((DEPLOY / "systemd" / name).read_text()
+                    .replace("/opt/pfleet/bin/pfleet", shutil.which("true") or "/bin/true"))
+    r = subprocess.run([tool, "security", "--offline=yes", str(unit)], capture_output=True,
+                       text=True, timeout=60)
+    if "--offline" in r.stderr and "unrecognized" in r.stderr:
+        pytest.skip("systemd-analyze security has no --offline (systemd < 250)")
+    level = re.search(r"Overall exposure level for \S+: ([\d.]+)", r.stdout)
+    assert level, r.stdout + r.stderr
+    assert float(level.group(1)) <= 3.0, r.stdout
 
 
 def test_units_verify_with_systemd_analyze(tmp_path: Path) -> None:

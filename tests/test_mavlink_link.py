@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import select
+import socket
+import threading
 import time
+from collections.abc import Iterator
 
 import pytest
 from pymavlink import mavutil
@@ -119,6 +125,54 @@ def test_a_looped_waypoints_command_is_flown_again_and_again(tmp_path) -> None:
             time.sleep(0.02)
         assert reached[:6] == [2, 3, 2, 3, 2, 3], reached  # round and round, not HOLD
         assert link.state().mode == "AUTO"
+
+
+@contextlib.contextmanager
+def _serial_line_to(udp_port: int) -> Iterator[str]:
+    """A pseudo-terminal (a serial line, as a boat's /dev/ttyACM0) whose far end is
+    bridged to a simulator listening on UDP ``udp_port``; yields the tty's path."""
+    master, slave = os.openpty()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.connect(("127.0.0.1", udp_port))
+    stop = threading.Event()
+
+    def pump() -> None:
+        while not stop.is_set():
+            ready, _, _ = select.select([master, sock], [], [], 0.1)
+            try:
+                if master in ready:
+                    sock.send(os.read(master, 4096))
+                if sock in ready:
+                    os.write(master, sock.recv(65536))
+            except OSError:  # the link closed its end, or the simulator is not up yet
+                time.sleep(0.05)
+
+    bridge = threading.Thread(target=pump, daemon=True)
+    bridge.start()
+    try:
+        yield os.ttyname(slave)
+    finally:
+        stop.set()
+        bridge.join(timeout=2)
+        sock.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_serial_autopilot_is_read_and_commanded(tmp_path) -> None:
+    # the field path: "/dev/ttyACM0,115200" (device and baud) through pyserial
+    port = free_udp_port()
+    with Sim(f"udpin:127.0.0.1:{port}", tmp_path / "sim.log", *FAST), \
+            _serial_line_to(port) as tty_path, \
+            VehicleLink(f"{tty_path},115200", FRAME, stream_hz=20) as link:
+        assert link.target_sysid == 1
+        s = link.wait_state(5.0)
+        assert s is not None and s.fix_type == 3
+        target = (20.0, 10.0)
+        out = link.goto(target, speed=2.5)
+        assert out.ok, out.detail
+        assert wait_for(lambda: dist(link.state().position, target) <= 2.0, 15), \
+            f"boat at {link.state().position}, not near {target}"
 
 
 def test_station_keeping_holds_within_radius(tmp_path) -> None:

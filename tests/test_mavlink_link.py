@@ -15,8 +15,9 @@ import pytest
 from pymavlink import mavutil
 
 from agent.commands import execute
-from agent.vehicle_link import VehicleLink, Waypoint
+from agent.vehicle_link import VehicleLink, VehicleLinkError, Waypoint
 from protocol import VehicleCommand
+from protocol.ports import free_port
 from tests.test_mavlink_support import (
     FAST,
     FRAME,
@@ -173,6 +174,30 @@ def test_a_serial_autopilot_is_read_and_commanded(tmp_path) -> None:
         assert out.ok, out.detail
         assert wait_for(lambda: dist(link.state().position, target) <= 2.0, 15), \
             f"boat at {link.state().position}, not near {target}"
+
+
+def test_an_autopilot_over_tcp_is_read_and_commanded(tmp_path) -> None:
+    # mavlink-router and SITL also offer TCP (tcpin on the vehicle side)
+    port = free_port()
+    with Sim(f"tcpin:127.0.0.1:{port}", tmp_path / "sim.log", *FAST) as sim:
+        link = wait_for(lambda: _started_or_none(VehicleLink(f"tcp:127.0.0.1:{port}", FRAME,
+                                                             stream_hz=20)), 10.0)
+        assert link, sim.log_text()
+        try:
+            assert link.wait_state(5.0) is not None
+            out = link.goto((-15.0, 10.0), speed=2.5)
+            assert out.ok, out.detail
+            assert wait_for(lambda: dist(link.state().position, (-15.0, 10.0)) <= 2.0, 15)
+        finally:
+            link.close()
+
+
+def _started_or_none(link: VehicleLink) -> VehicleLink | None:
+    """``link`` started, or None while the simulator's TCP port is not listening yet."""
+    try:
+        return link.start(timeout_s=5.0)
+    except VehicleLinkError:
+        return None
 
 
 def test_station_keeping_holds_within_radius(tmp_path) -> None:

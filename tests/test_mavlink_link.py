@@ -176,6 +176,29 @@ def test_a_serial_autopilot_is_read_and_commanded(tmp_path) -> None:
             f"boat at {link.state().position}, not near {target}"
 
 
+def test_a_serial_autopilot_that_vanishes_and_comes_back_is_heard_again(tmp_path) -> None:
+    # an autopilot on USB re-enumerates when it reboots: /dev/serial/by-id/... vanishes
+    # and comes back (a new device behind the same name): here a symlink re-pointed
+    # from one pseudo-terminal to a new one
+    port = free_udp_port()
+    name = tmp_path / "ttyAP"
+    with Sim(f"udpin:127.0.0.1:{port}", tmp_path / "sim.log", *FAST):
+        with _serial_line_to(port) as first:
+            name.symlink_to(first)
+            link = VehicleLink(f"{name},115200", FRAME, stream_hz=20).start()
+            assert link.wait_state(5.0) is not None
+        try:
+            assert wait_for(lambda: link.state().stale, 5.0)  # unplugged
+            with _serial_line_to(port) as second:
+                name.unlink()
+                name.symlink_to(second)
+                # measured ~2 s (pymavlink's autoreconnect reopens the name); 5 s bound
+                assert wait_for(lambda: not link.state().stale, 5.0), link.counters_snapshot()
+                assert link.counters_snapshot()["link_recovered"] == 1
+        finally:
+            link.close()
+
+
 def test_an_autopilot_over_tcp_is_read_and_commanded(tmp_path) -> None:
     # mavlink-router and SITL also offer TCP (tcpin on the vehicle side)
     port = free_port()

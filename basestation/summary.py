@@ -237,6 +237,11 @@ def table(summary: dict[str, Any]) -> str:
     lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True))]
     lines.append("-" * len(lines[0]))
     lines += ["  ".join(c.ljust(w) for c, w in zip(x, widths, strict=True)) for x in rows]
+    no_error = [r for r in summary["rows"] if r["rmse"] is None and r["estimates"]]
+    if no_error:
+        lines.append(f"RMSE '-': no estimate after the {summary.get('warmup_s', WARMUP_S):g} s "
+                     "warm-up, or no ground truth to compare with (run longer, or check "
+                     "that the target publishes its state)")
     if summary.get("link_windows"):
         lines.append("link-loss windows (s from start): " + ", ".join(
             f"{a:.1f}-{'end' if b is None else f'{b:.1f}'}" for a, b in summary["link_windows"]))

@@ -76,3 +76,15 @@ def test_the_printed_table_says_when_the_machine_did_not_keep_up():
     assert "step overruns: 3 of 1200 steps (a1 3/600)" in few and "keep up" not in few
     many = table({"rows": rows(60)})
     assert "step overruns: 60 of 1200 steps (a1 60/600) -- this machine did not keep up" in many
+
+
+def test_the_printed_table_says_why_an_rmse_is_missing():
+    """A run shorter than the warm-up printed '-' for every RMSE, unexplained."""
+    from basestation.summary import table
+
+    row = {"agent": "a1", "filter": "pf", "rmse": None, "max_error": None,
+           "rmse_tiled": None, "estimates": 80, "consensus_received": 16,
+           "consensus_dropped": 0, "rejected": 0}
+    assert "no estimate after the 10 s warm-up" in table({"rows": [row], "warmup_s": 10.0})
+    scored = dict(row, rmse=1.0, max_error=2.0, rmse_tiled=1.0)
+    assert "warm-up" not in table({"rows": [scored], "warmup_s": 10.0})

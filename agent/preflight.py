@@ -358,10 +358,11 @@ def _gather_autopilot(cfg: Any, a: argparse.Namespace) -> list[Check]:
     from agent.vehicle_link import VehicleLinkError, VehicleLinkTimeout
 
     m = cfg.mavlink
-    link = vehicle_link(cfg, None)  # heartbeat and fix only: no mission frame needed
     out: list[Check] = []
+    link = None
     try:
         try:
+            link = vehicle_link(cfg, None)  # heartbeat and fix only: no mission frame needed
             link.start(timeout_s=a.heartbeat_timeout, wait=True)
         except VehicleLinkTimeout:
             out.append(check_heartbeat(m.endpoint, a.heartbeat_timeout, False))
@@ -383,7 +384,8 @@ def _gather_autopilot(cfg: Any, a: argparse.Namespace) -> list[Check]:
         out.append(check_gps(st.fix_type if st else None, st.satellites if st else None,
                              a.min_satellites, a.gps_timeout))
     finally:
-        link.close()
+        if link is not None:
+            link.close()
     return out
 
 

@@ -192,6 +192,24 @@ def test_missing_autopilot_is_reported_clearly(tmp_path: Path) -> None:
 
 
 @pytest.mark.integration
+def test_a_missing_signing_key_is_a_failed_check_not_a_crash(tmp_path: Path) -> None:
+    # preflight is what a field team runs before the keys are in place: it crashed
+    # with a traceback when the MAVLink signing key file was missing
+    cfg = _config(tmp_path, _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM),
+                  _free_port(socket.SOCK_STREAM))
+    missing = tmp_path / "no-such.mavlink.key"
+    cfg.write_text(cfg.read_text().replace(
+        "[mavlink]\n", f'[mavlink]\nsigning_key_file = "{missing}"\n', 1))
+    code, doc = _preflight(cfg, "--heartbeat-timeout", "1", "--skip", "peers", "--skip",
+                           "clock")
+    assert code == 1
+    hb = _by_name(doc)["heartbeat"]
+    assert hb["status"] == FAIL and f"cannot read signing key file {missing}" in hb["detail"]
+    assert _by_name(doc)["gps"]["status"] == SKIP
+    assert _by_name(doc)["disk"]["status"] == PASS  # the checks after it still ran
+
+
+@pytest.mark.integration
 def test_bad_config_fails_first_line(tmp_path: Path) -> None:
     cfg = tmp_path / "bad.toml"
     cfg.write_text((ROOT / "deploy" / "config" / "t.toml").read_text()

@@ -24,10 +24,11 @@ test: $(STAMP) lab-deps
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 # What some tests need beyond pip, installed where we can (root with apt-get): nftables
-# for the netns outage tests, Debian's chromium for the web view's browser test. Without
-# them those tests skip and say why.
+# for the netns outage tests, Debian's chromium for the web view's browser test, strace
+# and systemd-analyze for the units' sandbox tests. Without them those tests skip and
+# say why.
 lab-deps:
-	@for need in nft:nftables chromium:chromium; do \
+	@for need in nft:nftables chromium:chromium strace:strace systemd-analyze:systemd; do \
 	  cmd=$${need%%:*}; pkg=$${need##*:}; \
 	  if [ "$$(id -u)" = 0 ] && ! command -v $$cmd >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then \
 	    echo "lab-deps: installing $$pkg (apt-get)"; \

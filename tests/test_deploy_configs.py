@@ -169,6 +169,7 @@ def test_unit_key_fields(name: str) -> None:
     assert svc["NoNewPrivileges"] == "yes" and svc["CapabilityBoundingSet"] == ""
     assert svc["ProtectSystem"] == "strict" and svc["ProtectHome"] == "yes"
     assert svc["Restart"] == "on-failure"
+    assert u["Unit"]["StartLimitIntervalSec"] == "0"  # restarts never stop (late WiFi)
     assert svc["StandardOutput"] == "journal" and svc["StandardError"] == "journal"
     assert svc["KillSignal"] == "SIGTERM"
     assert 0 < int(svc["TimeoutStopSec"]) <= 10

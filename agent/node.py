@@ -90,8 +90,20 @@ log = logging.getLogger("pfleet.agent")
 _REJECT_RECORDS_PER_S = 5
 #: distinct senders counted per link (``link.<sender>.ok|lost``); bounds the Health map
 _LINK_SENDERS_MAX = 64
+#: Health says "another process publishes as <id>" this long after the last such sample
+DUPLICATE_STATUS_NS = 10_000_000_000
 #: command id prefix of the vehicle's own lost-link action (agent/lostlink.py)
 _LOST_LINK_ID = "lostlink."
+
+
+def _claims(msg: Message) -> str | None:
+    """The vehicle a message says it comes from, for the kinds a vehicle publishes about
+    itself (its state and its gossip); None for the rest."""
+    if isinstance(msg, VehicleState):
+        return msg.vehicle
+    if isinstance(msg, ParticleSubset | TileMessage):
+        return msg.sender
+    return None
 
 
 def _kind_of(msg: Message) -> str:
@@ -160,6 +172,7 @@ class AgentNode(Process):
         self._peer_subs: list[Any] = []  # the subscriptions of _peer_keys
         self._peer_subscribed: tuple[str, ...] | None = None
         self._pose_stale = False
+        self._duplicate_seen_ns: int | None = None  # last state/gossip heard under our id
 
     @property
     def overruns(self) -> int:
@@ -230,6 +243,9 @@ class AgentNode(Process):
                 return
         if isinstance(msg, Health):
             return  # the base station's health: liveness only (agent/lostlink.py)
+        if _claims(msg) == self.id:
+            self._duplicate_identity(item.key, t_ns)
+            return
         if isinstance(msg, VehicleCommand):
             self._record(item.key, item.payload, t_ns, item.recv_time_ns)
             self._vehicle_command(msg, t_ns)
@@ -488,9 +504,23 @@ class AgentNode(Process):
                      mission=describe(self.core.applied), status=self.health_status())
         self._publish(self.keys.health(self.id), msg, t_ns)
 
+    def _duplicate_identity(self, key: str, t_ns: int) -> None:
+        """Our subscriptions take remote samples only: a state or gossip under our own id
+        comes from another process using it (two vehicles with one config or one set of
+        keys). Counted, logged, and in Health's status for the base station's view."""
+        self.counters.inc("identity.duplicate")
+        if self._duplicate_seen_ns is None or t_ns - self._duplicate_seen_ns > 10e9:
+            log.error("another process on the mesh publishes as %s (%s): each vehicle needs "
+                      "its own id and identity (vehicle config, keys)", self.id, key[:128])
+        self._duplicate_seen_ns = t_ns
+
     # ------------------------------------------------------------------ main
     def health_status(self) -> dict[str, str]:
         out = super().health_status()
+        seen = self._duplicate_seen_ns
+        if seen is not None and self.clock.now_ns() - seen < DUPLICATE_STATUS_NS:
+            out["identity"] = (f"another process publishes as {self.id}: two vehicles with "
+                               "the same id or keys")
         lost = self._lost.status(self.clock.time())
         if lost:
             out["links"] = lost

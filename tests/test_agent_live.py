@@ -467,6 +467,32 @@ def _member_session(f: Fleet, who: str) -> Mesh:
     return Mesh(FleetSecurity(who, "pfleet", f.keys).zenoh_config(f.zspec), Keys("pfleet"))
 
 
+def test_a_second_process_using_an_agents_id_is_reported(fleet):
+    """Two vehicles with one config or one set of keys: the state under a2's id from
+    another session reaches a2 (its subscriptions take remote samples only), which
+    counts it, logs it and says so in its Health status (the base station's view)."""
+    f, probe = fleet
+    fake = VehicleState("a2", "agent", time.time(), 10.0, 10.0, 42.0, -71.0, 0.0, fix=3)
+    h0 = probe.next_health("a2")
+    assert "identity" not in h0.status
+    with _member_session(f, "a2") as as_a2:  # the same identity, a second process
+        time.sleep(1.0)  # the session joins the mesh
+        pub = as_a2.publisher(probe.keys.state("a2"), command=True)
+        for _ in range(5):
+            pub.put(encode(fake))
+            time.sleep(0.1)
+        for _ in range(4):  # a Health may have left a2 before it took the samples
+            h1 = probe.next_health("a2")
+            if h1.counters.get("identity.duplicate", 0) > h0.counters.get(
+                    "identity.duplicate", 0):
+                break
+        else:
+            pytest.fail(f"a2 did not count the duplicate: {h1.counters}")
+    assert "another process publishes as a2" in h1.status["identity"]
+    assert "another process on the mesh publishes as a2" in f.log_text("a2")
+    assert probe.next_health("a1").counters.get("identity.duplicate", 0) == 0  # a1: a peer
+
+
 def test_fuzzed_payloads_are_rejected_and_the_agent_keeps_estimating(fleet):
     f, probe = fleet
     with _member_session(f, "a2") as as_a2, _member_session(f, "t") as as_t:

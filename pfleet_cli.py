@@ -10,6 +10,7 @@ without its own signal handling is stopped here with 130).
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 #: subcommand -> (module implementing it, one-line description)
@@ -72,6 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"pfleet {name}: interrupted", file=sys.stderr)
         return 130
+    except OSError as e:  # a path, a permission, a full disk: the user's to fix, say which
+        if os.environ.get("PFLEET_TRACEBACK"):
+            raise
+        where = f" {e.filename}" if e.filename else ""
+        print(f"pfleet {name}: cannot use{where}: {e.strerror or e} "
+              "(PFLEET_TRACEBACK=1 shows where)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

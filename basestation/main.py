@@ -382,16 +382,14 @@ def run(args: argparse.Namespace) -> int:
         logger.error("pfleet base: cannot write %s: %s", run_dir, e)
     got: list[int] = []
     stop = stop_on_signals(got)
+    security = fleet_security(args, "base", prefix, run_dir, "pfleet base")
+    if security is None:  # before the web view: a base station that cannot start serves none
+        return EXIT_CONFIG
     try:  # before the mission clock starts: serving the page costs the mission no time
         web = WebHook.start(args.web, mission, controls=True, default=args.web_default,
                             fallback=args.web_fallback, url_file=args.web_url_file)
     except (OSError, ValueError) as e:
         print(f"pfleet base: {e}", file=sys.stderr)
-        return EXIT_CONFIG
-    security = fleet_security(args, "base", prefix, run_dir, "pfleet base")
-    if security is None:
-        if web is not None:
-            web.close()
         return EXIT_CONFIG
     base = BaseStation(mission, Keys(prefix), Inbox(keep_rejected=True), None, view,
                        args.view_every, security, args.start_timeout, stop=stop,

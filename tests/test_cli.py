@@ -88,3 +88,19 @@ def test_bad_input_exits_2_and_ctrl_c_130(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(sim.replay, "main", interrupted)
     assert pfleet_cli.main(["replay", "x"]) == 130
     assert "pfleet replay: interrupted" in capsys.readouterr().err
+
+
+def test_an_output_path_that_cannot_be_written_is_named_not_a_traceback(tmp_path):
+    run = tmp_path / "run"
+    subprocess.run([sys.executable, "-m", "pfleet_cli", "generate", "--mission", "1",
+                    "--duration", "3", "--inputs-only", "--run-dir", str(run)], check=True,
+                   capture_output=True, timeout=60)
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")  # a file where a directory must go
+    for args in (["replay", str(run), "--out", str(blocked / "out")],
+                 ["log", "export", "--csv", "--out", str(blocked / "csv"), str(run)]):
+        r = subprocess.run([sys.executable, "-m", "pfleet_cli", *args], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 1, (args, r.stderr)
+        assert f"pfleet {args[0]}: cannot use {blocked}" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr, r.stderr

@@ -90,8 +90,9 @@ log = logging.getLogger("pfleet.agent")
 _REJECT_RECORDS_PER_S = 5
 #: distinct senders counted per link (``link.<sender>.ok|lost``); bounds the Health map
 _LINK_SENDERS_MAX = 64
-#: Health says "another process publishes as <id>" this long after the last such sample
-DUPLICATE_STATUS_NS = 10_000_000_000
+#: another process publishing under our id: logged at most this often, and in Health's
+#: status until this long after the last such sample
+DUPLICATE_REPORT_NS = 10_000_000_000
 #: command id prefix of the vehicle's own lost-link action (agent/lostlink.py)
 _LOST_LINK_ID = "lostlink."
 
@@ -173,6 +174,7 @@ class AgentNode(Process):
         self._peer_subscribed: tuple[str, ...] | None = None
         self._pose_stale = False
         self._duplicate_seen_ns: int | None = None  # last state/gossip heard under our id
+        self._duplicate_logged_ns: int | None = None  # ... and when that was last logged
 
     @property
     def overruns(self) -> int:
@@ -509,7 +511,9 @@ class AgentNode(Process):
         comes from another process using it (two vehicles with one config or one set of
         keys). Counted, logged, and in Health's status for the base station's view."""
         self.counters.inc("identity.duplicate")
-        if self._duplicate_seen_ns is None or t_ns - self._duplicate_seen_ns > 10e9:
+        if self._duplicate_logged_ns is None or \
+                t_ns - self._duplicate_logged_ns > DUPLICATE_REPORT_NS:
+            self._duplicate_logged_ns = t_ns
             log.error("another process on the mesh publishes as %s (%s): each vehicle needs "
                       "its own id and identity (vehicle config, keys)", self.id, key[:128])
         self._duplicate_seen_ns = t_ns
@@ -518,7 +522,7 @@ class AgentNode(Process):
     def health_status(self) -> dict[str, str]:
         out = super().health_status()
         seen = self._duplicate_seen_ns
-        if seen is not None and self.clock.now_ns() - seen < DUPLICATE_STATUS_NS:
+        if seen is not None and self.clock.now_ns() - seen < DUPLICATE_REPORT_NS:
             out["identity"] = (f"another process publishes as {self.id}: two vehicles with "
                                "the same id or keys")
         lost = self._lost.status(self.clock.time())

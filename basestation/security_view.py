@@ -1,6 +1,7 @@
 """What the base station's view says about security (pure).
 
-One line per concern, empty when all is well: processes running insecure (their
+One line per concern, empty when all is well (:func:`alert_lines` adds the processes'
+own Health status lines for both live views): processes running insecure (their
 Health ``insecure`` flag, the base station's own included), commands a vehicle refused
 (``auth.refused.<reason>`` / ``bounds.refused`` counters of its Health) and forged or
 unverifiable acks the base station threw away.
@@ -45,3 +46,13 @@ def security_lines(health: Mapping[str, tuple[float, Any]], base_insecure: bool,
             lines.append(f"{what}s thrown away: " + ", ".join(
                 f"{k} {n}" for k, n in sorted(forged.items())))
     return lines
+
+
+def alert_lines(health: Mapping[str, tuple[float, Any]], base_insecure: bool,
+                base_counters: Mapping[str, int]) -> list[str]:
+    """What needs an operator's eye, in both live views (tty and web): why a process is
+    degraded (its Health ``status``: a stale autopilot link, a lost base station, a
+    second process using its id, ...), then the security lines above."""
+    lines = [f"!! {proc} {k}: {t}" for proc, (_rt, h) in sorted(health.items())
+             for k, t in sorted(h.status.items())]
+    return lines + security_lines(health, base_insecure, base_counters)

@@ -24,7 +24,7 @@ from typing import Any
 
 from basestation.monitor import Monitor, counter_totals
 from basestation.outages import real_outages as outages
-from basestation.security_view import security_lines
+from basestation.security_view import alert_lines
 from protocol import Health
 
 
@@ -180,11 +180,9 @@ def render(v: ViewInput) -> str:
                      str(h.counters.get("log.lost", 0))])
     lines += _table(["process", "role", "mission", "rx", "dropped", "rejected", "overruns",
                      "mavlink", "health age", "log lost"], rows)
-    for proc, (_rt, h) in sorted(m.health.items()):  # why a process is degraded
-        lines += [f"!! {proc} {k}: {t}" for k, t in sorted(h.status.items())]
+    lines += alert_lines(m.health, v.insecure, v.security_counters)
     if m.last_reject:
         lines.append(f"last rejected: {m.last_reject}")
-    lines += security_lines(m.health, v.insecure, v.security_counters)
     if v.events:
         lines.append("")
         lines += [f"  {e}" for e in v.events[-5:]]

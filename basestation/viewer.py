@@ -37,6 +37,7 @@ from basestation.cli_common import (
 )
 from basestation.mission import MissionError, load
 from basestation.monitor import Monitor
+from basestation.security_view import alert_lines
 from basestation.web.hook import WebHook, add_web_args
 from basestation.web.picture import Frame
 from protocol import CommandAck, Keys, LinkCommand
@@ -137,7 +138,8 @@ class Viewer(Process):
         return Frame(m.name if m else "(heard)", None,
                      tuple((v.id, v.role) for v in m.vehicles) if m else (),
                      self.web.area, self.web.grid, windows=active,
-                     events=tuple(self.events), controls=False)
+                     events=tuple(self.events), controls=False,
+                     alerts=tuple(alert_lines(self.monitor.health, False, {})))
 
 
 def run(args: argparse.Namespace) -> int:

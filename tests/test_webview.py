@@ -194,6 +194,22 @@ def test_a_taken_address_fails_unless_fallback_then_the_url_file_says_where(tmp_
             hook.close()
 
 
+def test_alerts_are_the_processes_status_and_security_lines_in_both_views():
+    from basestation.security_view import alert_lines
+
+    mon, pic = Monitor(target="t"), Picture()
+    mon.on_message("k", Health("a2", "agent", 1.0, {"auth.refused.expired": 2},
+                               status={"identity": "another process publishes as a2"}), 1.0)
+    mon.on_message("k", Health("a1", "agent", 1.0, {}, insecure=True), 1.0)
+    alerts = alert_lines(mon.health, False, {})
+    assert alerts == ["!! a2 identity: another process publishes as a2",
+                      "!! INSECURE (no TLS, unsigned commands): a1",
+                      "refused commands: a2 expired 2"]
+    f = Frame("m", 1.0, (("a1", "agent"), ("a2", "agent")), alerts=tuple(alerts))
+    assert snapshot(mon, pic, 1.5, f)["alerts"] == alerts
+    assert snapshot(mon, pic, 1.5, Frame("m", 1.0, ()))["alerts"] == []
+
+
 def test_server_gates_controls_and_answers_through_the_owner():
     """A real server on 127.0.0.1: the owner's loop answers; bad requests never reach it."""
     m = load(MISSION)

@@ -109,6 +109,13 @@ def test_base_station_page_shows_updates_and_drops_links(fleet, browser):
     page.wait_for_selector("#vehicles tr[data-vehicle=a2] >> text=AUTO", timeout=15_000)
     assert {r["vehicle"] for r in _rows(page, "vehicles")} == {"a1", "a2", "t"}
     page.wait_for_selector("#estimates tr[data-agent=a1]", timeout=15_000)
+    # an alert the snapshot carries (what the tty view marks "!!") shows in the header
+    shown = page.evaluate("""() => {
+        snap = {...snap, alerts: ["!! a2 identity: another process publishes as a2"]};
+        render();
+        const a = document.querySelector('#alerts');
+        return [a.hidden, a.textContent, a.className]; }""")
+    assert shown == [False, "a2 identity: another process publishes as a2", "warn"], shown
     # updates: the snapshot counter moves. The rate itself (4 Hz) is the hook's schedule,
     # tested on a simulated clock in test_webview.py: here a CPU-starved machine may
     # deliver fewer, so only "it updates" is asserted (>= 2 new snapshots in 3 s).

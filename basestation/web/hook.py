@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from basestation.monitor import Monitor
+from basestation.security_view import alert_lines
 from basestation.web import control
 from basestation.web.picture import Frame, Picture, latlon_grid, snapshot
 
@@ -214,9 +215,12 @@ class WebHook:
         m, tr = base.mission, base.tracker
         windows = tr.active_windows(now) + [w for w in base.external.values()
                                             if w[0] <= now < w[1]]
+        insecure = bool(base.security and base.security.insecure)
+        alerts = alert_lines(base.monitor.health, insecure, base.auth_counters)
         return Frame(m.name, tr.mission_time(now), tuple((v.id, v.role) for v in m.vehicles),
                      self.area, self.grid, {v.id: tr.status(v.id) for v in m.vehicles},
-                     tuple(windows), commands(tr.outbox), tuple(base.events), controls=True)
+                     tuple(windows), commands(tr.outbox), tuple(base.events), controls=True,
+                     alerts=tuple(alerts))
 
     def apply(self, base: Any, req: Any, remote: str, now: float) -> dict[str, Any]:
         """One control request -> the tracker; the reply the page gets."""

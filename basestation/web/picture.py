@@ -102,6 +102,7 @@ class Frame:
     commands: tuple[dict[str, Any], ...] = ()  # commands in flight / acked (hook.commands)
     events: tuple[str, ...] = ()
     controls: bool = False  # whether this server accepts commands at all
+    alerts: tuple[str, ...] = ()  # basestation.security_view.alert_lines
 
 
 def ellipse(cov: np.ndarray, k: float = 2.0) -> tuple[float, float, float]:
@@ -231,4 +232,5 @@ def snapshot(m: Monitor, pic: Picture, now: float, f: Frame, seq: int = 0) -> di
         "real_outages": [{"link": o.link, "from": o.sender, "to": o.receiver,
                           "seconds": _r(o.seconds, 1), "gone": o.gone} for o in real.values()],
         "commands": list(f.commands), "events": list(f.events[-EVENTS_SHOWN:]),
+        "alerts": list(f.alerts),
     }

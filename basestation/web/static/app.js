@@ -141,6 +141,10 @@ function render() {
   rs.textContent = real.length ? "REAL OUTAGES (sender>receiver): " + real.map((o) =>
     `${o.link} ${fmt(o.seconds, 0)} s${o.gone ? " gone" : ""}`).join("; ") : "";
   rs.className = real.length ? "warn" : "";
+  const al = $("alerts"), alerts = s.alerts || [];  // what the tty view marks "!!"
+  al.hidden = alerts.length === 0;
+  al.textContent = alerts.map((a) => a.replace(/^!! /, "")).join(" · ");
+  al.className = alerts.length ? "warn" : "";
   buildControls(s);
 
   const vb = $("vehicles").tBodies[0];

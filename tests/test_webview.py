@@ -222,6 +222,7 @@ def test_server_gates_controls_and_answers_through_the_owner():
         class Base:  # the attributes WebHook reads of a BaseStation
             mission, tracker, external, events = m, CommandTracker(m, 0.0), {}, []
             monitor = Monitor()
+            security, auth_counters = None, {}
 
             def note(self, text: str) -> None:
                 self.events.append(text)
@@ -361,6 +362,7 @@ def test_snapshots_at_4_hz_on_the_loop_clock():
     class Base:
         mission, tracker, external, events = m, CommandTracker(m, 0.0), {}, []
         monitor = Monitor()
+        security, auth_counters = None, {}
 
     srv = Srv()
     hook = WebHook(srv, m)

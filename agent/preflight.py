@@ -487,10 +487,10 @@ def gather(a: argparse.Namespace) -> list[Check]:
         return [first] + [Check(n, SKIP, "config invalid") for n in CHECKS[1:]]
     checks = [check_config(a.config, None, f"{cfg.vehicle.role} {cfg.vehicle.id}, "
                                            f"{cached_mission_text(cfg)}")]
-    from agent.preflight_security import check_security
+    from agent.preflight_security import check_security, service_user
 
     checks.append(Check("security", SKIP, "--skip") if "security" in skip
-                  else check_security(cfg, Check, PASS, WARN, FAIL))
+                  else check_security(cfg, Check, PASS, WARN, FAIL, service_user()))
     from agent.preflight_link import gather_sndbuf
 
     checks.append(Check("sndbuf", SKIP, "--skip") if "sndbuf" in skip

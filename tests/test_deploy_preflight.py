@@ -4,10 +4,13 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -290,3 +293,40 @@ def test_security_check_fails_without_keys_or_signing_unless_insecure(tmp_path: 
     bench = re.sub(r"^\[security\].*", "[security]\ninsecure = true\n", unsigned,
                    flags=re.M | re.S)
     assert check(bench).status == WARN and "INSECURE" in check(bench).detail
+
+
+def test_security_check_fails_when_the_services_user_cannot_read_the_keys(tmp_path: Path):
+    """Keys installed for root only (before the units ran as ``pfleet``) would stop the
+    service at start: preflight says so, with the command that fixes it."""
+    from agent.config import load_config
+    from agent.preflight import Check
+    from agent.preflight_security import check_security, key_files, readable_by
+    from protocol.pki import init_ca, issue
+
+    # under /tmp (searchable by everyone), not pytest's own 0700 directory
+    top = Path(tempfile.mkdtemp(prefix="pfleet-keys-", dir="/tmp"))
+    try:
+        top.chmod(0o755)
+        keys = top / "keys"
+        init_ca(keys)
+        issue(keys, "a1", "agent")
+        cfg_path = tmp_path / "a1.toml"
+        cfg_path.write_text((ROOT / "deploy" / "config" / "a1.toml").read_text()
+                            .replace("/etc/pfleet/keys", str(keys)))
+        cfg = load_config(cfg_path)
+        service = (54321, {54321})  # owns none of these files, in none of their groups
+        for p in key_files(cfg):
+            p.chmod(0o600)  # the owner's alone, as the install before the change left them
+        assert not readable_by(keys / "a1.key", *service)
+        c = check_security(cfg, Check, PASS, WARN, FAIL, service)
+        assert c.status == FAIL and "cannot read" in c.detail
+        assert "install.sh --keys DIR --id a1" in c.detail
+        assert check_security(cfg, Check, PASS, WARN, FAIL, None).status == PASS  # no user
+        if os.geteuid() == 0:  # only root can hand files to another group: as install.sh
+            for p in [keys, *key_files(cfg)]:
+                os.chown(p, -1, 54321)
+                p.chmod(0o750 if p.is_dir() else 0o640)
+            assert readable_by(keys / "a1.key", *service)
+            assert check_security(cfg, Check, PASS, WARN, FAIL, service).status == PASS
+    finally:
+        shutil.rmtree(top, ignore_errors=True)

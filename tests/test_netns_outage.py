@@ -295,9 +295,11 @@ def test_the_summary_lists_the_real_outage_per_directed_link(runs, variant) -> N
     for link in ("a1>a2", "a2>a1"):
         w = [o for o in real if o["link"] == link and o["start"] < OUTAGE_S]
         assert len(w) == 1, (variant, link, real)
-        # starts at the last message before the cut (5 Hz states: within 0.5 s) and ends
-        # at the first after the return (heal budget + one state period + slack)
-        assert -0.5 <= w[0]["start"] <= 0.1, (variant, w)
+        # starts at the last message before the cut (5 Hz states: within 0.5 s; after it
+        # by what was already queued when the nft rules took hold, 0.112 s once in a full
+        # suite on the loaded 2-core machine, so 0.25 s) and ends at the first after the
+        # return (heal budget + one state period + slack)
+        assert -0.5 <= w[0]["start"] <= 0.25, (variant, w)
         assert OUTAGE_S <= w[0]["end"] <= OUTAGE_S + HEAL_BUDGET_S + 0.5, (variant, w)
 
 

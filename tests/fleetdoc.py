@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 from typing import Any
 
 from agent.applied import Applied, applied
 from agent.config import AgentConfig, parse_config
 from agent.mission import Mission, from_dict
+from protocol.pki import init_ca, issue
+
+ROOT = Path(__file__).resolve().parents[1]
 
 #: Three filters side by side, small enough for fast tests.
 FILTERS = [
@@ -51,3 +55,13 @@ def running(vid: str = "a1", seed: int = 5, m: Mission | None = None,
             **top: Any) -> tuple[AgentConfig, Applied]:
     cfg = vehicle(vid, seed, **top)
     return cfg, applied(cfg, m or mission())
+
+
+def shipped_a1_with_keys(keys: Path, config: Path) -> Path:
+    """``deploy/config/a1.toml`` written to ``config``, its keys a fresh fleet CA with
+    a1's identity in ``keys`` instead of /etc/pfleet/keys; returns ``config``."""
+    init_ca(keys)
+    issue(keys, "a1", "agent")
+    config.write_text((ROOT / "deploy" / "config" / "a1.toml").read_text()
+                      .replace("/etc/pfleet/keys", str(keys)))
+    return config

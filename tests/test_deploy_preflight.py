@@ -301,19 +301,14 @@ def test_security_check_fails_when_the_services_user_cannot_read_the_keys(tmp_pa
     from agent.config import load_config
     from agent.preflight import Check
     from agent.preflight_security import check_security, key_files, readable_by
-    from protocol.pki import init_ca, issue
+    from tests.fleetdoc import shipped_a1_with_keys
 
     # under /tmp (searchable by everyone), not pytest's own 0700 directory
     top = Path(tempfile.mkdtemp(prefix="pfleet-keys-", dir="/tmp"))
     try:
         top.chmod(0o755)
         keys = top / "keys"
-        init_ca(keys)
-        issue(keys, "a1", "agent")
-        cfg_path = tmp_path / "a1.toml"
-        cfg_path.write_text((ROOT / "deploy" / "config" / "a1.toml").read_text()
-                            .replace("/etc/pfleet/keys", str(keys)))
-        cfg = load_config(cfg_path)
+        cfg = load_config(shipped_a1_with_keys(keys, tmp_path / "a1.toml"))
         service = (54321, {54321})  # owns none of these files, in none of their groups
         for p in key_files(cfg):
             p.chmod(0o600)  # the owner's alone, as the install before the change left them

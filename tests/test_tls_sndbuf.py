@@ -104,14 +104,9 @@ def test_preflight_reads_the_request_from_the_vehicles_secured_config(tmp_path: 
     the shipped one, or the file's own; the kernel's cap is this machine's."""
     from agent.config import load_config
     from agent.preflight_link import gather_sndbuf
-    from protocol.pki import init_ca, issue
+    from tests.fleetdoc import shipped_a1_with_keys
 
-    keys = tmp_path / "keys"
-    init_ca(keys)
-    issue(keys, "a1", "agent")
-    cfg = tmp_path / "a1.toml"
-    cfg.write_text((ROOT / "deploy" / "config" / "a1.toml").read_text()
-                   .replace("/etc/pfleet/keys", str(keys)))
+    cfg = shipped_a1_with_keys(tmp_path / "keys", tmp_path / "a1.toml")
     zfile = tmp_path / "zenoh.json5"
     shipped = (ROOT / "deploy" / "zenoh" / "peer-wifi.json5").read_text()
     for text, want in ((shipped, TLS_SO_SNDBUF),

@@ -8,7 +8,9 @@
 # * Idempotent: the source tree's fingerprint is stored in PREFIX/installed.sha256;
 #   when it matches, the script changes nothing and says so.
 # * Upgrades in place: a changed source tree is reinstalled into the same venv.
-# * Needs nothing beyond Python >= 3.11 with venv and the Python package index.
+# * Needs nothing beyond Python >= 3.11 with venv and the Python package index. For the
+#   systemd units, a system Python (not one under /home or /root: ProtectHome hides it;
+#   the script warns).
 # * --keys: copy identity ID from a `pfleet keys` directory to ETC/keys (default
 #   /etc/pfleet/keys; owned by root, readable by group G only: directory 0750, keys
 #   0640): ca.pem, roster.json, ID.pem, ID.key, ID.mavlink.key; never ca.key. G
@@ -35,7 +37,7 @@ while [ $# -gt 0 ]; do
     --id) key_id=${2:?--id needs an identity}; shift 2 ;;
     --etc) etc=${2:?--etc needs a directory}; shift 2 ;;
     --group) group=${2:?--group needs a group name}; shift 2 ;;
-    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) die "unknown option '$1' (see --help)" ;;
   esac
 done
@@ -72,6 +74,16 @@ fi
 command -v "$python" >/dev/null || die "python interpreter '$python' not found"
 "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
   || die "pfleet needs Python >= 3.11; '$python' is $("$python" -V 2>&1)"
+# The units' ProtectHome=yes hides /home, /root and /run/user from the services: a venv
+# on an interpreter installed there (pyenv, conda, a user's build) cannot start under
+# systemd (status 203/EXEC, restarted every 2 s; tests/test_deploy_systemd.py).
+base_prefix=$("$python" -c 'import os, sys; print(os.path.realpath(sys.base_prefix))')
+case "$base_prefix/" in
+  /home/*|/root/*|/run/user/*)
+    echo "install.sh: WARNING: $python lives in $base_prefix, which the systemd units" \
+         "hide (ProtectHome=yes): the services will not start (status 203/EXEC)." \
+         "For the units install with a system Python: --python /usr/bin/python3" >&2 ;;
+esac
 
 # Fingerprint of everything that ends up installed: the package sources and metadata.
 fingerprint=$(cd "$source_dir" && find pyproject.toml pfleet_cli.py agent basestation protocol sim \

@@ -290,3 +290,20 @@ def read_records(path: Path) -> list:
     from protocol.log import read_log
 
     return [r for r in read_log(path) if r.message is not None or r.topic.startswith("local/")]
+
+
+def estimate_errors(recs: list, vid: str, filter_name: str, t_from: float,
+                    t_to: float) -> list[float]:
+    """Distance of ``vid``'s ``filter_name`` estimates (message time in ``[t_from, t_to]``)
+    to the target's state heard at about the same time, from one run log's records."""
+    truth = [(r.message.time, r.message.east, r.message.north) for r in recs
+             if r.topic == "pfleet/t/state" and r.message is not None]
+    ests = [r.message for r in recs
+            if r.topic == f"pfleet/{vid}/filter/{filter_name}/estimate" and r.message is not None
+            and t_from <= r.message.time <= t_to]
+    out = []
+    for e in ests:
+        near = min(truth, key=lambda s: abs(s[0] - e.time), default=None)
+        if near is not None and abs(near[0] - e.time) < 0.5:
+            out.append(float(((e.mean[0] - near[1]) ** 2 + (e.mean[1] - near[2]) ** 2) ** 0.5))
+    return out

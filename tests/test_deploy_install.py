@@ -52,6 +52,11 @@ def test_install_twice_changes_nothing_then_upgrades(tmp_path: Path) -> None:
 
     first = _install(prefix, source)
     assert first.returncode == 0, first.stdout + first.stderr
+    # an interpreter under a home directory is one the units' ProtectHome=yes hides
+    base = subprocess.run(["python3", "-c", "import os, sys; print(os.path.realpath("
+                           "sys.base_prefix))"], capture_output=True, text=True).stdout.strip()
+    hidden = base.startswith(("/home/", "/root/", "/run/user/"))
+    assert ("ProtectHome=yes" in first.stderr) == hidden, (base, first.stderr)
     assert "pfleet installed in" in first.stdout
     pfleet = prefix / "bin" / "pfleet"
     assert pfleet.is_symlink() and os.access(pfleet, os.X_OK)

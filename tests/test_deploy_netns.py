@@ -44,6 +44,7 @@ from tests.netns_lab import (
     Procs,
     deploy_vehicle_config,
     deploy_zenoh_config,
+    estimate_errors,
     fleet_keys,
     read_records,
     unavailable_reason,
@@ -84,21 +85,6 @@ def _counter_at(health: list[tuple[float, dict[str, int]]], t: float, name: str,
     assert rows, f"no health {'before' if before else 'after'} {t}"
     ht, c = rows[-1] if before else rows[0]
     return ht, c.get(name, 0)
-
-
-def _errors(recs: list, vid: str, t_from: float, t_to: float) -> list[float]:
-    """Distance of ``vid``'s estimate to the target's state heard at about the same time."""
-    truth = [(r.message.time, r.message.east, r.message.north) for r in recs
-             if r.topic == "pfleet/t/state" and r.message is not None]
-    ests = [r.message for r in recs
-            if r.topic == f"pfleet/{vid}/filter/{FILTER}/estimate" and r.message is not None
-            and t_from <= r.message.time <= t_to]
-    out = []
-    for e in ests:
-        near = min(truth, key=lambda s: abs(s[0] - e.time), default=None)
-        if near is not None and abs(near[0] - e.time) < 0.5:
-            out.append(float(((e.mean[0] - near[1]) ** 2 + (e.mean[1] - near[2]) ** 2) ** 0.5))
-    return out
 
 
 def _topics_from(recs: list, pattern: str, t_from: float = 0.0) -> set[str]:
@@ -231,9 +217,9 @@ def test_field_setup_across_network_namespaces(tmp_path: Path) -> None:
 
     # 2. + 5. tracking with the base station, and gossip + tracking after it is gone
     for vid in AGENTS:
-        err = _errors(logs[vid], vid, t_clock + 4.0, t_clock + DROP_START)
+        err = estimate_errors(logs[vid], vid, FILTER, t_clock + 4.0, t_clock + DROP_START)
         assert len(err) > 20 and statistics.median(err) < TRACK_M, (vid, err[-10:])
-        err_after = _errors(logs[vid], vid, t_down + 3.0, t_end)
+        err_after = estimate_errors(logs[vid], vid, FILTER, t_down + 3.0, t_end)
         assert len(err_after) > 20 and statistics.median(err_after) < TRACK_M, (
             vid, err_after[-10:])
         h = _health(logs[vid], vid)

@@ -1,0 +1,226 @@
+"""A private systemd for tests: the machine's own systemd binary booted as PID 1 of new
+pid, mount, network, UTS and IPC namespaces, on an overlay of ``/`` whose writes go to a
+tmpfs, so that the shipped units run under a real service manager without touching the
+machine: no user it creates, no file it writes and no packet it sends leaves the lab.
+
+It boots ``pfleet-lab.target`` (basic.target and nothing the machine enables for
+multi-user); its ``lo`` (systemd brings it up) also holds the reference field
+addresses of ``deploy/config`` (192.168.50.10-13), so the shipped configs run with
+their own addresses. ``run`` executes a command inside, ``path`` maps
+a path inside to one the test can read and write (``/proc/PID/root``).
+
+Needs root, ``unshare``, overlayfs and ``/lib/systemd/systemd``: :func:`unavailable_reason`
+says which is missing, and a lab that does not reach "running" raises with the boot log.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+SYSTEMD = Path("/lib/systemd/systemd")
+#: the reference field setup's addresses (deploy/config/*.toml)
+FIELD_ADDRESSES = ("192.168.50.10", "192.168.50.11", "192.168.50.12", "192.168.50.13")
+
+_TARGET = """[Unit]
+Description=pfleet systemd lab (basic system, nothing of the machine's multi-user set)
+Requires=basic.target
+After=basic.target
+AllowIsolate=yes
+"""
+
+_BOOT = """#!/bin/sh
+# runs in the new namespaces: overlay of / (writes to a tmpfs), then systemd as PID 1
+set -e
+R={root}
+mkdir -p {rw}/upper {rw}/work
+mount -t overlay overlay -o lowerdir=/,upperdir={rw}/upper,workdir={rw}/work $R
+mount -t tmpfs -o mode=755 tmpfs $R/dev     # its own /dev, as systemd-nspawn's
+for n in null zero full random urandom tty; do
+  touch $R/dev/$n; mount --bind /dev/$n $R/dev/$n
+done
+mkdir -p $R/dev/pts $R/dev/shm
+mount -t devpts -o newinstance,ptmxmode=0666,mode=620 devpts $R/dev/pts
+ln -s pts/ptmx $R/dev/ptmx
+mount -t tmpfs -o mode=1777 tmpfs $R/dev/shm
+ln -s /proc/self/fd $R/dev/fd
+mount -t proc proc $R/proc
+mount --rbind /sys $R/sys
+mount -o remount,bind,ro $R/sys        # as systemd-nspawn: udev and sysctl stay off,
+mount --bind $R/proc/sys $R/proc/sys    # the machine's kernel settings untouched
+mount -o remount,bind,ro $R/proc/sys
+mount -t tmpfs -o mode=755 tmpfs $R/run
+mount -t tmpfs -o mode=1777 tmpfs $R/tmp
+{binds}mkdir -p $R/etc/systemd/system
+cat > $R/etc/systemd/system/pfleet-lab.target <<'UNIT'
+{target}UNIT
+: > $R/etc/machine-id
+for u in {masked}; do ln -sf /dev/null $R/etc/systemd/system/$u; done
+mkdir -p $R/oldroot
+cd $R
+pivot_root . oldroot
+umount -l /oldroot
+exec env container=pfleet-lab {systemd} --system --unit=pfleet-lab.target
+"""
+#: units that would act on the machine's kernel, not the lab's (modules, binfmt)
+_MASKED = ("systemd-modules-load.service", "systemd-binfmt.service",
+           "proc-sys-fs-binfmt_misc.automount", "systemd-remount-fs.service")
+
+
+def unavailable_reason() -> str | None:
+    """Why a systemd lab cannot run here, or None."""
+    if os.geteuid() != 0:
+        return "needs root (namespaces, mounts)"
+    for tool in ("unshare", "nsenter", "ip"):
+        if shutil.which(tool) is None:
+            return f"no {tool}"
+    if not SYSTEMD.exists():
+        return f"no {SYSTEMD} (make lab-deps installs systemd)"
+    if "overlay" not in Path("/proc/filesystems").read_text():
+        return "no overlayfs in this kernel"
+    return None
+
+
+class SystemdLab:
+    """``with SystemdLab(tmp_path, binds={repo: "/opt/src"}) as lab: lab.run("systemctl", ...)``.
+
+    ``binds``: host directories shown read-only at the given paths inside (e.g. the
+    source tree and its dependencies); everything else is the overlay.
+    """
+
+    def __init__(self, scratch: Path, binds: dict[Path, str] | None = None,
+                 boot_timeout: float = 60.0) -> None:
+        self.scratch = Path(scratch)
+        self.binds = [(Path(h).resolve(), i) for h, i in (binds or {}).items()]
+        self.boot_timeout = boot_timeout
+        self.pid: int | None = None  # systemd, as seen from the host
+        self._unshare: subprocess.Popen | None = None
+        self._rw = None
+
+    @property
+    def upper(self) -> Path:
+        """Everything the lab wrote over the machine's ``/`` (the overlay's upper layer)."""
+        return self.scratch / "rw" / "upper"
+
+    # -- life cycle ---------------------------------------------------------------
+    def __enter__(self) -> SystemdLab:
+        root, rw = self.scratch / "root", self.scratch / "rw"
+        root.mkdir(parents=True)
+        rw.mkdir()
+        # the overlay's writes, on a tmpfs mounted here, so the test can see ``upper``
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256m,mode=755", "tmpfs", str(rw)],
+                       check=True)
+        self._rw: Path | None = rw
+        script = self.scratch / "boot.sh"
+        script.write_text(_BOOT.format(root=root, rw=rw, target=_TARGET, systemd=SYSTEMD,
+                                       binds="".join(
+                                           f'mkdir -p "$R{inside}"\n'
+                                           f'mount --bind "{host}" "$R{inside}"\n'
+                                           f'mount -o remount,bind,ro "$R{inside}"\n'
+                                           for host, inside in self.binds),
+                                       masked=" ".join(_MASKED)))
+        script.chmod(0o755)
+        self._console = open(self.scratch / "console.log", "wb")
+        self._unshare = subprocess.Popen(
+            ["unshare", "--mount", "--pid", "--fork", "--net", "--uts", "--ipc",
+             "--propagation", "private", str(script)],
+            stdin=subprocess.DEVNULL, stdout=self._console, stderr=subprocess.STDOUT)
+        try:
+            self._wait_running()
+            self._field_addresses()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _systemd_pid(self) -> int | None:
+        assert self._unshare is not None
+        kids = Path(f"/proc/{self._unshare.pid}/task/{self._unshare.pid}/children")
+        try:
+            pids = kids.read_text().split()
+        except OSError:
+            return None
+        for pid in pids:
+            try:
+                if Path(f"/proc/{pid}/exe").resolve() == SYSTEMD.resolve():
+                    return int(pid)
+            except OSError:
+                continue
+        return None
+
+    def _wait_running(self) -> None:
+        deadline = time.monotonic() + self.boot_timeout
+        state = ""
+        while time.monotonic() < deadline:
+            assert self._unshare is not None
+            if self._unshare.poll() is not None:
+                raise RuntimeError(f"systemd lab exited {self._unshare.returncode}: "
+                                   f"{self.console()}")
+            self.pid = self.pid or self._systemd_pid()
+            if self.pid is not None:
+                state = self.run("systemctl", "is-system-running", check=False).stdout.strip()
+                if state in ("running", "degraded"):
+                    return
+            time.sleep(0.3)
+        raise RuntimeError(f"systemd lab not running after {self.boot_timeout:.0f} s "
+                           f"(state {state!r}): {self.console()}")
+
+    def _field_addresses(self) -> None:
+        for a in FIELD_ADDRESSES:  # on lo: no dummy or veth driver needed
+            self.run("ip", "addr", "add", f"{a}/32", "dev", "lo")
+
+    def close(self) -> None:
+        if self.pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGRTMIN + 4)  # systemd: power off
+        if self._unshare is not None:
+            try:
+                self._unshare.wait(20)
+            except subprocess.TimeoutExpired:
+                self._unshare.kill()  # --fork's child (systemd) dies with its namespace
+                self._unshare.wait(10)
+            self._unshare = None
+        self.pid = None
+        if self._rw is not None:
+            subprocess.run(["umount", "--lazy", str(self._rw)], check=False)
+            self._rw = None
+        if not self._console.closed:
+            self._console.close()
+
+    # -- use ----------------------------------------------------------------------
+    def run(self, *argv: str, check: bool = True, timeout: float = 60.0,
+            **kw) -> subprocess.CompletedProcess:
+        """``argv`` run inside the lab (all its namespaces), as root."""
+        assert self.pid is not None, "the lab is not up"
+        done = subprocess.run(["nsenter", "-t", str(self.pid), "-m", "-p", "-n", "-u", "-i",
+                               *argv], capture_output=True, text=True, timeout=timeout, **kw)
+        if check and done.returncode != 0:
+            raise RuntimeError(f"in the systemd lab, {' '.join(argv)} exited "
+                               f"{done.returncode}: {done.stderr.strip()}{done.stdout.strip()}")
+        return done
+
+    def path(self, inside: str | Path) -> Path:
+        """A path inside the lab, as the host reaches it."""
+        assert self.pid is not None, "the lab is not up"
+        return Path(f"/proc/{self.pid}/root") / str(inside).lstrip("/")
+
+    def unit(self, name: str, *props: str) -> dict[str, str]:
+        """``systemctl show`` of ``name``: the properties asked for."""
+        out = self.run("systemctl", "show", name, "-p", ",".join(props)).stdout
+        return dict(line.split("=", 1) for line in out.splitlines() if "=" in line)
+
+    def journal(self, unit: str) -> str:
+        return self.run("journalctl", "--no-pager", "-o", "cat", "-u", unit,
+                        check=False).stdout
+
+    def console(self) -> str:
+        self._console.flush()
+        return (self.scratch / "console.log").read_text(errors="replace")[-4000:]

@@ -1,0 +1,208 @@
+"""The shipped units under a real systemd: the reference field setup (base station, a1,
+a2, target) started by ``systemctl`` on one host, with deploy/'s configs, units and
+sandbox as they ship (:mod:`tests.systemd_lab`: a private systemd on an overlay of the
+machine, in its own network namespace holding the reference addresses).
+
+What the lab installs in place of ``install.sh``'s venv (which needs the package index):
+``/opt/pfleet/venv`` from the system's ``/usr/bin/python3`` whose ``.pth`` adds this
+checkout (read-only at ``/opt/pfleet/src``) and the test venv's dependencies (read-only
+at ``/opt/pfleet/deps``); ``/opt/pfleet/bin/pfleet`` as install.sh links it. The keys go
+in with ``install.sh --keys`` (which creates the ``pfleet`` user inside the lab). Test
+edits of the shipped configs: each autopilot on its own UDP port (the four hosts share
+one loopback), and ``pfleet vehicle-sim`` behind it as a transient unit.
+
+What it proves: every service runs as ``pfleet`` with the sandbox applied (seccomp
+filter, no new privileges, no capabilities), writes only under ``/var/lib/pfleet``,
+logs to the journal without a permission error, forms the mesh and applies the
+mission; a killed agent is restarted into a new run directory; a configuration error
+(exit 2) is not restarted; ``systemctl stop`` ends every service cleanly.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+import sysconfig
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.netns_lab import estimate_errors, fleet_keys, read_records
+from tests.systemd_lab import SystemdLab, unavailable_reason
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+VEHICLES = ("a1", "a2", "t")
+PORTS = {"a1": 14551, "a2": 14552, "t": 14553}  # one loopback for the four hosts
+SERVICES = ("pfleet-base.service", "pfleet-agent@a1.service", "pfleet-agent@a2.service",
+            "pfleet-target@t.service")
+SYSTEM_PYTHON = Path("/usr/bin/python3")
+TRACK_M = 8.0  # as tests/test_deploy_netns.py
+#: journal lines that mean the sandbox or the install is in the way
+TROUBLE = re.compile(r"Traceback|Permission denied|Operation not permitted|"
+                     r"Read-only file system|No such file or directory")
+
+
+def _skip_reason() -> str | None:
+    reason = unavailable_reason()
+    if reason is not None:
+        return reason
+    if not SYSTEM_PYTHON.exists():
+        return f"no {SYSTEM_PYTHON} to build the lab's /opt/pfleet/venv on"
+    minor = subprocess.run([str(SYSTEM_PYTHON), "-c", "import sys; print(sys.version_info[:2])"],
+                           capture_output=True, text=True).stdout.strip()
+    if minor != str(sys.version_info[:2]):
+        return (f"{SYSTEM_PYTHON} is Python {minor}, the test venv's dependencies are built "
+                f"for {sys.version_info[:2]}")
+    return None
+
+
+def _install(lab: SystemdLab, keys: Path) -> None:
+    """/opt/pfleet as install.sh lays it out, the fleet keys, configs and units."""
+    lab.run(str(SYSTEM_PYTHON), "-m", "venv", "--without-pip", "/opt/pfleet/venv")
+    site = lab.run("/opt/pfleet/venv/bin/python", "-c",
+                   "import sysconfig; print(sysconfig.get_paths()['purelib'])").stdout.strip()
+    (lab.path(site) / "pfleet-lab.pth").write_text(
+        "/opt/pfleet/src\nimport site; site.addsitedir('/opt/pfleet/deps')\n")
+    script = lab.path("/opt/pfleet/venv/bin/pfleet")
+    script.write_text("#!/opt/pfleet/venv/bin/python\nimport sys\nfrom pfleet_cli import main\n"
+                      "sys.exit(main())\n")
+    script.chmod(0o755)
+    lab.path("/opt/pfleet/bin").mkdir()
+    lab.path("/opt/pfleet/bin/pfleet").symlink_to("/opt/pfleet/venv/bin/pfleet")
+
+    shutil.copytree(keys, lab.path("/var/tmp/fleet-keys"))
+    for vid in ("base", *VEHICLES):
+        lab.run("/opt/pfleet/src/deploy/install.sh", "--keys", "/var/tmp/fleet-keys",
+                "--id", vid)
+    etc = lab.path("/etc/pfleet")
+    shutil.copy(DEPLOY / "config" / "mission.toml", etc)
+    shutil.copy(DEPLOY / "config" / "zenoh.json5", etc)
+    for vid in VEHICLES:
+        text, n = re.subn(r"^endpoint = .*$", f'endpoint = "udpin:127.0.0.1:{PORTS[vid]}"',
+                          (DEPLOY / "config" / f"{vid}.toml").read_text(), flags=re.M)
+        assert n == 1
+        (etc / f"{vid}.toml").write_text(text)
+    for unit in (DEPLOY / "systemd").glob("*.service"):
+        shutil.copy(unit, lab.path("/etc/systemd/system"))
+    lab.run("systemctl", "daemon-reload")
+
+
+def _start_simulators(lab: SystemdLab) -> None:
+    """Each vehicle's autopilot: ``pfleet vehicle-sim`` as a transient unit, signing with
+    the vehicle's MAVLink key, at its mission start."""
+    from agent.geo import LocalFrame
+    from agent.mission import parse
+
+    mission = parse((DEPLOY / "config" / "mission.toml").read_text())
+    frame = LocalFrame(*mission.datum)
+    for vid in VEHICLES:
+        v = mission.vehicle(vid)
+        lat, lon = (float(x) for x in frame.to_latlon(*v.start))
+        lab.run("systemd-run", f"--unit=sim-{vid}", "--collect", "/opt/pfleet/bin/pfleet",
+                "vehicle-sim", "--id", vid, "--sysid", str(v.sysid), "--mavlink",
+                f"udpout:127.0.0.1:{PORTS[vid]}", "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}",
+                "--heading", str(v.heading_deg), "--signing-key-file",
+                f"/var/tmp/fleet-keys/{vid}.mavlink.key")
+
+
+def _wait(what: str, ok, timeout: float, why=lambda: "") -> None:
+    deadline = time.monotonic() + timeout
+    while not ok():
+        assert time.monotonic() < deadline, f"{what} not within {timeout:.0f} s: {why()}"
+        time.sleep(0.3)
+
+
+def _status(lab: SystemdLab, pid: str) -> dict[str, str]:
+    text = lab.path(f"/proc/{pid}/status").read_text()
+    return dict(line.split(":\t", 1) for line in text.splitlines() if ":\t" in line)
+
+
+def _runs(lab: SystemdLab, vid: str) -> list[Path]:
+    return sorted(lab.path("/var/lib/pfleet/runs").glob(f"*-{vid}"))
+
+
+def test_the_shipped_units_run_the_field_setup_under_systemd(tmp_path: Path) -> None:
+    reason = _skip_reason()
+    if reason is not None:
+        pytest.skip(f"systemd lab unavailable: {reason}")
+    keys = fleet_keys(tmp_path)
+    deps = Path(sysconfig.get_paths()["purelib"])
+    binds = {ROOT: "/opt/pfleet/src", deps: "/opt/pfleet/deps"}
+    with SystemdLab(tmp_path / "lab", binds=binds) as lab:
+        journals = lambda: {s: lab.journal(s)[-2000:] for s in SERVICES}  # noqa: E731
+        _install(lab, keys)
+        _start_simulators(lab)
+        lab.run("systemctl", "start", *SERVICES, timeout=120)
+        _wait("every service active", lambda: all(
+            lab.unit(s, "ActiveState")["ActiveState"] == "active" for s in SERVICES), 30,
+            journals)
+        # the mission reached every vehicle (each caches what it accepted)
+        _wait("the mission accepted by every vehicle", lambda: all(
+            lab.path(f"/var/lib/pfleet/runs/{v}.mission").exists() for v in VEHICLES), 60,
+            journals)
+
+        # every service is pfleet's, sandboxed, and only writes under /var/lib/pfleet
+        uid = lab.run("id", "-u", "pfleet").stdout.strip()
+        for s in SERVICES:
+            pid = lab.unit(s, "MainPID")["MainPID"]
+            st = _status(lab, pid)
+            assert st["Uid"].split() == [uid] * 4, (s, st["Uid"])
+            assert st["NoNewPrivs"] == "1" and st["Seccomp"] == "2", (s, st)
+            assert int(st["CapEff"], 16) == 0 and int(st["CapBnd"], 16) == 0, (s, st)
+        for vid in ("base", *VEHICLES):
+            (run,) = _runs(lab, vid)
+            assert run.stat().st_uid == int(uid)
+        written = [str(p.relative_to(lab.upper)) for p in lab.upper.rglob("*")
+                   if p.lstat().st_uid == int(uid)]
+        assert written and all(w.startswith("var/lib/pfleet") for w in written), written
+        time.sleep(5.0)  # some tracking to record
+
+        # a killed agent is restarted, into a new run directory
+        pid = lab.unit("pfleet-agent@a1.service", "MainPID")["MainPID"]
+        lab.run("kill", "-KILL", pid)
+
+        def restarted() -> bool:
+            u = lab.unit("pfleet-agent@a1.service", "MainPID", "NRestarts", "ActiveState")
+            return (u["ActiveState"] == "active" and u["NRestarts"] == "1"
+                    and u["MainPID"] not in ("0", pid))
+
+        _wait("a1 restarted", restarted, 20, journals)
+        _wait("a1's second run directory", lambda: len(_runs(lab, "a1")) == 2, 20, journals)
+
+        # a configuration error (no /etc/pfleet/a9.toml: exit 2) is left failed
+        lab.run("systemctl", "start", "pfleet-agent@a9.service", check=False)
+        time.sleep(4.0)  # two RestartSec
+        a9 = lab.unit("pfleet-agent@a9.service", "ActiveState", "NRestarts", "ExecMainStatus")
+        assert a9["ActiveState"] == "failed" and a9["NRestarts"] == "0", a9
+
+        # a clean stop: SIGTERM, exit 0, well inside TimeoutStopSec
+        t_stop = time.time()
+        t0 = time.monotonic()
+        lab.run("systemctl", "stop", *SERVICES, timeout=60)
+        stopped = time.monotonic() - t0
+        for s in SERVICES:
+            u = lab.unit(s, "ActiveState", "Result")
+            assert u == {"ActiveState": "inactive", "Result": "success"}, (s, u, journals()[s])
+        assert stopped < 5.0, stopped
+        for s, text in journals().items():
+            bad = [ln for ln in text.splitlines() if TROUBLE.search(ln)]
+            assert bad == [], (s, bad)
+
+        # the mesh formed and the agents tracked: from the base station's record
+        (base_run,) = _runs(lab, "base")
+        recs = read_records(base_run / "base.mcap")
+    topics = {r.topic for r in recs}
+    assert {f"pfleet/{v}/state" for v in VEHICLES} <= topics, topics
+    for vid in ("a1", "a2"):
+        assert {f"pfleet/{vid}/filter/{f}/estimate" for f in ("pf", "pf-spread", "bayes")} \
+            <= topics, topics
+    # a2 ran throughout (a1 restarted a few seconds before the stop): on the target by
+    # then (the area is 120 m x 80 m, a fix of two agents is good to ~1-3 m)
+    err = estimate_errors(recs, "a2", "pf-spread", t_stop - 3.0, t_stop)
+    assert len(err) >= 10 and max(err) < TRACK_M, err

@@ -20,12 +20,14 @@ mission; a killed agent is restarted into a new run directory; a configuration e
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
 import sys
 import sysconfig
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -93,22 +95,19 @@ def _install(lab: SystemdLab, keys: Path) -> None:
     lab.run("systemctl", "daemon-reload")
 
 
-def _start_simulators(lab: SystemdLab) -> None:
-    """Each vehicle's autopilot: ``pfleet vehicle-sim`` as a transient unit, signing with
-    the vehicle's MAVLink key, at its mission start."""
+def _start_simulator(lab: SystemdLab, vid: str, mavlink: str) -> None:
+    """``vid``'s autopilot: ``pfleet vehicle-sim`` as a transient unit on ``mavlink``,
+    signing with the vehicle's MAVLink key, at its mission start."""
     from agent.geo import LocalFrame
     from agent.mission import parse
 
     mission = parse((DEPLOY / "config" / "mission.toml").read_text())
-    frame = LocalFrame(*mission.datum)
-    for vid in VEHICLES:
-        v = mission.vehicle(vid)
-        lat, lon = (float(x) for x in frame.to_latlon(*v.start))
-        lab.run("systemd-run", f"--unit=sim-{vid}", "--collect", "/opt/pfleet/bin/pfleet",
-                "vehicle-sim", "--id", vid, "--sysid", str(v.sysid), "--mavlink",
-                f"udpout:127.0.0.1:{PORTS[vid]}", "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}",
-                "--heading", str(v.heading_deg), "--signing-key-file",
-                f"/var/tmp/fleet-keys/{vid}.mavlink.key")
+    v = mission.vehicle(vid)
+    lat, lon = (float(x) for x in LocalFrame(*mission.datum).to_latlon(*v.start))
+    lab.run("systemd-run", f"--unit=sim-{vid}", "--collect", "/opt/pfleet/bin/pfleet",
+            "vehicle-sim", "--id", vid, "--sysid", str(v.sysid), "--mavlink", mavlink,
+            "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}", "--heading", str(v.heading_deg),
+            "--signing-key-file", f"/var/tmp/fleet-keys/{vid}.mavlink.key")
 
 
 def _wait(what: str, ok, timeout: float, why=lambda: "") -> None:
@@ -127,76 +126,83 @@ def _runs(lab: SystemdLab, vid: str) -> list[Path]:
     return sorted(lab.path("/var/lib/pfleet/runs").glob(f"*-{vid}"))
 
 
-def test_the_shipped_units_run_the_field_setup_under_systemd(tmp_path: Path) -> None:
+@pytest.fixture
+def lab(tmp_path: Path) -> Iterator[SystemdLab]:
+    """A booted systemd lab with pfleet, the fleet keys, configs and units installed."""
     reason = _skip_reason()
     if reason is not None:
         pytest.skip(f"systemd lab unavailable: {reason}")
     keys = fleet_keys(tmp_path)
     deps = Path(sysconfig.get_paths()["purelib"])
     binds = {ROOT: "/opt/pfleet/src", deps: "/opt/pfleet/deps"}
-    with SystemdLab(tmp_path / "lab", binds=binds) as lab:
-        journals = lambda: {s: lab.journal(s)[-2000:] for s in SERVICES}  # noqa: E731
-        _install(lab, keys)
-        _start_simulators(lab)
-        lab.run("systemctl", "start", *SERVICES, timeout=120)
-        _wait("every service active", lambda: all(
-            lab.unit(s, "ActiveState")["ActiveState"] == "active" for s in SERVICES), 30,
-            journals)
-        # the mission reached every vehicle (each caches what it accepted)
-        _wait("the mission accepted by every vehicle", lambda: all(
-            lab.path(f"/var/lib/pfleet/runs/{v}.mission").exists() for v in VEHICLES), 60,
-            journals)
+    with SystemdLab(tmp_path / "lab", binds=binds) as booted:
+        _install(booted, keys)
+        yield booted
 
-        # every service is pfleet's, sandboxed, and only writes under /var/lib/pfleet
-        uid = lab.run("id", "-u", "pfleet").stdout.strip()
-        for s in SERVICES:
-            pid = lab.unit(s, "MainPID")["MainPID"]
-            st = _status(lab, pid)
-            assert st["Uid"].split() == [uid] * 4, (s, st["Uid"])
-            assert st["NoNewPrivs"] == "1" and st["Seccomp"] == "2", (s, st)
-            assert int(st["CapEff"], 16) == 0 and int(st["CapBnd"], 16) == 0, (s, st)
-        for vid in ("base", *VEHICLES):
-            (run,) = _runs(lab, vid)
-            assert run.stat().st_uid == int(uid)
-        written = [str(p.relative_to(lab.upper)) for p in lab.upper.rglob("*")
-                   if p.lstat().st_uid == int(uid)]
-        assert written and all(w.startswith("var/lib/pfleet") for w in written), written
-        time.sleep(5.0)  # some tracking to record
 
-        # a killed agent is restarted, into a new run directory
-        pid = lab.unit("pfleet-agent@a1.service", "MainPID")["MainPID"]
-        lab.run("kill", "-KILL", pid)
+def test_the_shipped_units_run_the_field_setup_under_systemd(lab: SystemdLab) -> None:
+    journals = lambda: {s: lab.journal(s)[-2000:] for s in SERVICES}  # noqa: E731
+    for vid in VEHICLES:
+        _start_simulator(lab, vid, f"udpout:127.0.0.1:{PORTS[vid]}")
+    lab.run("systemctl", "start", *SERVICES, timeout=120)
+    _wait("every service active", lambda: all(
+        lab.unit(s, "ActiveState")["ActiveState"] == "active" for s in SERVICES), 30,
+        journals)
+    # the mission reached every vehicle (each caches what it accepted)
+    _wait("the mission accepted by every vehicle", lambda: all(
+        lab.path(f"/var/lib/pfleet/runs/{v}.mission").exists() for v in VEHICLES), 60,
+        journals)
 
-        def restarted() -> bool:
-            u = lab.unit("pfleet-agent@a1.service", "MainPID", "NRestarts", "ActiveState")
-            return (u["ActiveState"] == "active" and u["NRestarts"] == "1"
-                    and u["MainPID"] not in ("0", pid))
+    # every service is pfleet's, sandboxed, and only writes under /var/lib/pfleet
+    uid = lab.run("id", "-u", "pfleet").stdout.strip()
+    for s in SERVICES:
+        pid = lab.unit(s, "MainPID")["MainPID"]
+        st = _status(lab, pid)
+        assert st["Uid"].split() == [uid] * 4, (s, st["Uid"])
+        assert st["NoNewPrivs"] == "1" and st["Seccomp"] == "2", (s, st)
+        assert int(st["CapEff"], 16) == 0 and int(st["CapBnd"], 16) == 0, (s, st)
+    for vid in ("base", *VEHICLES):
+        (run,) = _runs(lab, vid)
+        assert run.stat().st_uid == int(uid)
+    written = [str(p.relative_to(lab.upper)) for p in lab.upper.rglob("*")
+               if p.lstat().st_uid == int(uid)]
+    assert written and all(w.startswith("var/lib/pfleet") for w in written), written
+    time.sleep(5.0)  # some tracking to record
 
-        _wait("a1 restarted", restarted, 20, journals)
-        _wait("a1's second run directory", lambda: len(_runs(lab, "a1")) == 2, 20, journals)
+    # a killed agent is restarted, into a new run directory
+    pid = lab.unit("pfleet-agent@a1.service", "MainPID")["MainPID"]
+    lab.run("kill", "-KILL", pid)
 
-        # a configuration error (no /etc/pfleet/a9.toml: exit 2) is left failed
-        lab.run("systemctl", "start", "pfleet-agent@a9.service", check=False)
-        time.sleep(4.0)  # two RestartSec
-        a9 = lab.unit("pfleet-agent@a9.service", "ActiveState", "NRestarts", "ExecMainStatus")
-        assert a9["ActiveState"] == "failed" and a9["NRestarts"] == "0", a9
+    def restarted() -> bool:
+        u = lab.unit("pfleet-agent@a1.service", "MainPID", "NRestarts", "ActiveState")
+        return (u["ActiveState"] == "active" and u["NRestarts"] == "1"
+                and u["MainPID"] not in ("0", pid))
 
-        # a clean stop: SIGTERM, exit 0, well inside TimeoutStopSec
-        t_stop = time.time()
-        t0 = time.monotonic()
-        lab.run("systemctl", "stop", *SERVICES, timeout=60)
-        stopped = time.monotonic() - t0
-        for s in SERVICES:
-            u = lab.unit(s, "ActiveState", "Result")
-            assert u == {"ActiveState": "inactive", "Result": "success"}, (s, u, journals()[s])
-        assert stopped < 5.0, stopped
-        for s, text in journals().items():
-            bad = [ln for ln in text.splitlines() if TROUBLE.search(ln)]
-            assert bad == [], (s, bad)
+    _wait("a1 restarted", restarted, 20, journals)
+    _wait("a1's second run directory", lambda: len(_runs(lab, "a1")) == 2, 20, journals)
 
-        # the mesh formed and the agents tracked: from the base station's record
-        (base_run,) = _runs(lab, "base")
-        recs = read_records(base_run / "base.mcap")
+    # a configuration error (no /etc/pfleet/a9.toml: exit 2) is left failed
+    lab.run("systemctl", "start", "pfleet-agent@a9.service", check=False)
+    time.sleep(4.0)  # two RestartSec
+    a9 = lab.unit("pfleet-agent@a9.service", "ActiveState", "NRestarts", "ExecMainStatus")
+    assert a9["ActiveState"] == "failed" and a9["NRestarts"] == "0", a9
+
+    # a clean stop: SIGTERM, exit 0, well inside TimeoutStopSec
+    t_stop = time.time()
+    t0 = time.monotonic()
+    lab.run("systemctl", "stop", *SERVICES, timeout=60)
+    stopped = time.monotonic() - t0
+    for s in SERVICES:
+        u = lab.unit(s, "ActiveState", "Result")
+        assert u == {"ActiveState": "inactive", "Result": "success"}, (s, u, journals()[s])
+    assert stopped < 5.0, stopped
+    for s, text in journals().items():
+        bad = [ln for ln in text.splitlines() if TROUBLE.search(ln)]
+        assert bad == [], (s, bad)
+
+    # the mesh formed and the agents tracked: from the base station's record
+    (base_run,) = _runs(lab, "base")
+    recs = read_records(base_run / "base.mcap")
     topics = {r.topic for r in recs}
     assert {f"pfleet/{v}/state" for v in VEHICLES} <= topics, topics
     for vid in ("a1", "a2"):
@@ -206,3 +212,69 @@ def test_the_shipped_units_run_the_field_setup_under_systemd(tmp_path: Path) -> 
     # then (the area is 120 m x 80 m, a fix of two agents is good to ~1-3 m)
     err = estimate_errors(recs, "a2", "pf-spread", t_stop - 3.0, t_stop)
     assert len(err) >= 10 and max(err) < TRACK_M, err
+
+
+A1 = "pfleet-agent@a1.service"
+
+
+def test_an_agent_whose_wifi_comes_up_late_is_restarted_until_it_is(lab: SystemdLab) -> None:
+    """a1 listens on its WiFi address (192.168.50.11), which is not there yet: it exits 1
+    and the unit restarts it every 2 s (StartLimitIntervalSec=0: for ever), until the
+    address comes and it runs."""
+    lab.run("ip", "addr", "del", "192.168.50.11/32", "dev", "lo")
+    lab.run("systemctl", "start", A1)
+    _wait("three restarts", lambda: int(lab.unit(A1, "NRestarts")["NRestarts"]) >= 3, 30,
+          lambda: lab.journal(A1)[-2000:])
+    assert "Cannot assign requested address" in lab.journal(A1)
+    lab.run("ip", "addr", "add", "192.168.50.11/32", "dev", "lo")
+
+    def running() -> bool:
+        runs = _runs(lab, "a1")
+        return (lab.unit(A1, "SubState")["SubState"] == "running" and bool(runs)
+                and (runs[-1] / "a1.mcap").exists())
+
+    _wait("a1 running once its address is up", running, 20, lambda: lab.journal(A1)[-2000:])
+    restarts = lab.unit(A1, "NRestarts")["NRestarts"]
+    time.sleep(3.0)  # longer than RestartSec: a running agent is not restarted again
+    assert lab.unit(A1, "NRestarts", "SubState") == {"NRestarts": restarts,
+                                                      "SubState": "running"}
+
+
+def test_a_serial_autopilot_on_the_shipped_endpoint(lab: SystemdLab) -> None:
+    """The shipped a1.toml as it is, ``/dev/ttyACM0,115200``: a serial line owned by
+    group dialout (mode 0660, as udev makes a USB autopilot's), which the unit reaches
+    through ``SupplementaryGroups=dialout``. The line is a pseudo-terminal bridged to a
+    simulator (tests/serial_bridge.py)."""
+    from agent.mission import parse, to_document
+    from agent.mission_cache import store
+    from protocol.messages import Mission
+
+    shutil.copy(DEPLOY / "config" / "a1.toml", lab.path("/etc/pfleet/a1.toml"))
+    mission = parse((DEPLOY / "config" / "mission.toml").read_text())
+    runs = lab.path("/var/lib/pfleet/runs")
+    runs.mkdir(parents=True)
+    store(runs / "a1.mission", Mission(mission.name, 1, to_document(mission)))  # accepted before
+    port = 14561
+    _start_simulator(lab, "a1", f"udpin:127.0.0.1:{port}")
+    lab.run("systemd-run", "--unit=serial-a1", "--collect", "-p",
+            "WorkingDirectory=/opt/pfleet/src", "/opt/pfleet/venv/bin/python", "-m",
+            "tests.serial_bridge", "/dev/ttyACM0", str(port))
+    # lexists: the link's absolute target is the lab's /dev/pts, not the host's
+    _wait("/dev/ttyACM0", lambda: os.path.lexists(lab.path("/dev/ttyACM0")), 10,
+          lambda: lab.journal("serial-a1.service"))
+    lab.run("systemctl", "start", A1)
+
+    def heard() -> bool:
+        text = lab.journal(A1)
+        return "running mission" in text
+    _wait("a1 running its cached mission", heard, 20, lambda: lab.journal(A1)[-2000:])
+    time.sleep(4.0)
+    lab.run("systemctl", "stop", A1)
+    (run,) = _runs(lab, "a1")
+    own = [r.message for r in read_records(run / "a1.mcap")
+           if r.topic == "pfleet/a1/state" and r.message is not None]
+    fresh = [m for m in own if not m.stale]
+    # the state goes out at 5 Hz: most of ~4 s fresh, read over the serial line
+    assert len(fresh) >= 10, (len(own), lab.journal(A1)[-2000:])
+    assert not any(TROUBLE.search(ln) for ln in lab.journal(A1).splitlines())
+

@@ -530,6 +530,9 @@ class AgentNode(Process):
             out["links"] = lost
         if self._pose_stale:
             out["autopilot"] = "autopilot link stale: bearings not used, filters only predict"
+        open_error = getattr(self._vehicle, "open_error", None)
+        if open_error:  # the endpoint itself: never heard, so not "stale" either
+            out["autopilot"] = f"{open_error} (trying again)"
         return out
 
     def _subscribe(self) -> None:

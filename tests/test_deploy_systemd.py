@@ -240,11 +240,11 @@ def test_an_agent_whose_wifi_comes_up_late_is_restarted_until_it_is(lab: Systemd
                                                       "SubState": "running"}
 
 
-def test_a_serial_autopilot_on_the_shipped_endpoint(lab: SystemdLab) -> None:
-    """The shipped a1.toml as it is, ``/dev/ttyACM0,115200``: a serial line owned by
-    group dialout (mode 0660, as udev makes a USB autopilot's), which the unit reaches
-    through ``SupplementaryGroups=dialout``. The line is a pseudo-terminal bridged to a
-    simulator (tests/serial_bridge.py)."""
+def _serial_a1(lab: SystemdLab) -> None:
+    """a1 with the shipped a1.toml as it is (``/dev/ttyACM0,115200``) and the shipped
+    mission in its cache (accepted before, so no base station is needed): the line a
+    pseudo-terminal owned by group dialout (mode 0660, as udev makes a USB autopilot's),
+    bridged to a simulator (tests/serial_bridge.py)."""
     from agent.mission import parse, to_document
     from agent.mission_cache import store
     from protocol.messages import Mission
@@ -253,7 +253,7 @@ def test_a_serial_autopilot_on_the_shipped_endpoint(lab: SystemdLab) -> None:
     mission = parse((DEPLOY / "config" / "mission.toml").read_text())
     runs = lab.path("/var/lib/pfleet/runs")
     runs.mkdir(parents=True)
-    store(runs / "a1.mission", Mission(mission.name, 1, to_document(mission)))  # accepted before
+    store(runs / "a1.mission", Mission(mission.name, 1, to_document(mission)))
     port = 14561
     _start_simulator(lab, "a1", f"udpin:127.0.0.1:{port}")
     lab.run("systemd-run", "--unit=serial-a1", "--collect", "-p",
@@ -262,19 +262,58 @@ def test_a_serial_autopilot_on_the_shipped_endpoint(lab: SystemdLab) -> None:
     # lexists: the link's absolute target is the lab's /dev/pts, not the host's
     _wait("/dev/ttyACM0", lambda: os.path.lexists(lab.path("/dev/ttyACM0")), 10,
           lambda: lab.journal("serial-a1.service"))
-    lab.run("systemctl", "start", A1)
 
-    def heard() -> bool:
-        text = lab.journal(A1)
-        return "running mission" in text
-    _wait("a1 running its cached mission", heard, 20, lambda: lab.journal(A1)[-2000:])
-    time.sleep(4.0)
+
+def _a1_states(lab: SystemdLab) -> list:
+    """a1's own published states, from its (one) run log; a1 stopped first."""
     lab.run("systemctl", "stop", A1)
     (run,) = _runs(lab, "a1")
-    own = [r.message for r in read_records(run / "a1.mcap")
-           if r.topic == "pfleet/a1/state" and r.message is not None]
-    fresh = [m for m in own if not m.stale]
+    return [r for r in read_records(run / "a1.mcap")
+            if r.topic in ("pfleet/a1/state", "pfleet/a1/health") and r.message is not None]
+
+
+def test_a_serial_autopilot_on_the_shipped_endpoint(lab: SystemdLab) -> None:
+    """The unit reaches the dialout-owned line through ``SupplementaryGroups=dialout``."""
+    _serial_a1(lab)
+    lab.run("systemctl", "start", A1)
+    _wait("a1 running its cached mission", lambda: "running mission" in lab.journal(A1), 20,
+          lambda: lab.journal(A1)[-2000:])
+    time.sleep(4.0)
+    recs = _a1_states(lab)
+    fresh = [r for r in recs if r.topic == "pfleet/a1/state" and not r.message.stale]
     # the state goes out at 5 Hz: most of ~4 s fresh, read over the serial line
-    assert len(fresh) >= 10, (len(own), lab.journal(A1)[-2000:])
+    assert len(fresh) >= 10, (len(recs), lab.journal(A1)[-2000:])
     assert not any(TROUBLE.search(ln) for ln in lab.journal(A1).splitlines())
 
+
+def test_a_serial_port_the_service_may_not_open_is_reported_and_tried_again(
+        lab: SystemdLab) -> None:
+    """A boat whose autopilot's device is in a group the unit does not have (a drop-in
+    here takes dialout away): the agent stays up on the mesh (no restart loop), says why
+    in the journal and in its Health, and opens the line once it may (the device given
+    to the service's group), without a restart."""
+    dropin = lab.path("/etc/systemd/system/pfleet-agent@a1.service.d")
+    dropin.mkdir(parents=True)
+    (dropin / "no-dialout.conf").write_text("[Service]\nSupplementaryGroups=\n")
+    lab.run("systemctl", "daemon-reload")
+    _serial_a1(lab)
+    lab.run("systemctl", "start", A1)
+    _wait("the refusal in the journal", lambda: "Permission denied" in lab.journal(A1), 20,
+          lambda: lab.journal(A1)[-2000:])
+    journal = lab.journal(A1)
+    assert "/dev/ttyACM0" in journal and "dialout" in journal and "Traceback" not in journal
+    time.sleep(3.0)  # longer than RestartSec: up, not restarted
+    assert lab.unit(A1, "SubState", "NRestarts") == {"SubState": "running", "NRestarts": "0"}
+    t_fix = time.time()
+    tty = os.readlink(lab.path("/dev/ttyACM0"))
+    lab.run("chgrp", "pfleet", tty)  # now the service's own group may open it
+    _wait("the line opened", lambda: "/dev/ttyACM0,115200 open" in lab.journal(A1), 10,
+          lambda: lab.journal(A1)[-2000:])
+    time.sleep(3.0)
+    recs = _a1_states(lab)
+    said = [r.message.status.get("autopilot", "") for r in recs
+            if r.topic == "pfleet/a1/health" and r.log_time_ns / 1e9 < t_fix]
+    assert any("Permission denied" in a for a in said), said
+    fresh = [r for r in recs if r.topic == "pfleet/a1/state" and not r.message.stale
+             and r.log_time_ns / 1e9 > t_fix]
+    assert len(fresh) >= 5, len(fresh)  # 5 Hz, within ~3 s of the line opening

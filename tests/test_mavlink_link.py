@@ -199,6 +199,29 @@ def test_a_serial_autopilot_that_vanishes_and_comes_back_is_heard_again(tmp_path
             link.close()
 
 
+def test_a_serial_autopilot_not_there_at_start_is_opened_when_it_appears(tmp_path) -> None:
+    # a companion computer boots faster than its USB autopilot: the node's link
+    # (start(wait=False)) says why it cannot open the port and tries again every 2 s,
+    # instead of the agent dying at start (it did: VehicleLinkError out of on_open)
+    port = free_udp_port()
+    name = tmp_path / "ttyAP"
+    link = VehicleLink(f"{name},115200", FRAME, stream_hz=20).start(wait=False)
+    try:
+        assert link.open_error is not None and str(name) in link.open_error
+        assert link.state() is None and link.counters_snapshot()["open_failed"] == 1
+        with pytest.raises(VehicleLinkError, match="cannot open MAVLink endpoint"):
+            VehicleLink(f"{name},115200", FRAME).start(wait=True)  # preflight's: at once
+        with Sim(f"udpin:127.0.0.1:{port}", tmp_path / "sim.log", *FAST), \
+                _serial_line_to(port) as tty_path:
+            name.symlink_to(tty_path)
+            # the next attempt is at most OPEN_RETRY_S (2 s) away; 6 s bound
+            assert link.wait_state(6.0) is not None and not link.state().stale
+            assert link.open_error is None
+            assert link.counters_snapshot()["open_failed"] >= 1
+    finally:
+        link.close()
+
+
 def test_an_autopilot_over_tcp_is_read_and_commanded(tmp_path) -> None:
     # mavlink-router and SITL also offer TCP (tcpin on the vehicle side)
     port = free_port()

@@ -6,6 +6,7 @@ See :mod:`agent.vehicle_link` for the documented public API.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import math
 import queue
@@ -39,6 +40,9 @@ log = logging.getLogger("pfleet.vehicle_link")
 #: the autopilot's ``time_boot_ms`` going back by more than this is a reboot (a restarted
 #: autopilot comes up disarmed in HOLD: docs/faults.md); less is taken for reordering
 REBOOT_BACKSTEP_MS = 1000
+#: an endpoint that cannot be opened at start (``start(wait=False)``) is tried again so
+#: often (a USB autopilot still booting, a serial port the service may not open yet)
+OPEN_RETRY_S = 2.0
 
 _MODE_NAMES: dict[int, str] = dict(mavutil.mode_mapping_rover)
 ROVER_MODES: dict[str, int] = {v: k for k, v in _MODE_NAMES.items()}
@@ -85,6 +89,7 @@ class VehicleLink:
         self.counters = Counters()
         self._rlog = RateLimitedLog(log, 5.0)
         self._conn: mavutil.mavfile | None = None
+        self.open_error: str | None = None  # why the endpoint cannot be opened, or None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._heard = threading.Event()
@@ -106,14 +111,18 @@ class VehicleLink:
     # ------------------------------------------------------------------ lifecycle
     def start(self, timeout_s: float = 10.0, wait: bool = True) -> VehicleLink:
         """Open the endpoint, start the I/O thread and (if ``wait``) wait for the
-        autopilot's heartbeat; raises :class:`VehicleLinkTimeout` naming the endpoint."""
+        autopilot's heartbeat; raises :class:`VehicleLinkTimeout` naming the endpoint.
+
+        An endpoint that cannot be opened raises :class:`VehicleLinkError` if ``wait``;
+        without ``wait`` (a node's long-lived link) the I/O thread tries it again every
+        ``OPEN_RETRY_S`` and ``open_error`` says why meanwhile."""
         if self._thread is not None:
             return self
-        try:
-            self._conn = open_connection(self.endpoint, self.source_system,
-                                         self.source_component, self.baud, self._key)
-        except Exception as exc:  # noqa: BLE001 - pymavlink raises many kinds
-            raise VehicleLinkError(f"cannot open MAVLink endpoint {self.endpoint}: {exc}") from exc
+        error = self._open()
+        if error is not None:
+            if wait:
+                raise VehicleLinkError(error)
+            self._open_failed_log()
         self._stop.clear()
         self._thread = threading.Thread(target=self._io_loop, name="vehicle-link", daemon=True)
         self._thread.start()
@@ -124,6 +133,27 @@ class VehicleLink:
             raise VehicleLinkTimeout(f"no heartbeat from {who} on {self.endpoint} "
                                      f"within {timeout_s:g} s{signed}")
         return self
+
+    def _open(self) -> str | None:
+        """Open the endpoint; None, or why it cannot be opened (also in ``open_error``,
+        counted in ``open_failed``)."""
+        try:
+            self._conn = open_connection(self.endpoint, self.source_system,
+                                         self.source_component, self.baud, self._key)
+        except Exception as exc:  # noqa: BLE001 - pymavlink raises many kinds
+            hint = ""
+            # pyserial's SerialException is an OSError carrying the open's errno
+            if getattr(exc, "errno", None) == errno.EACCES and self.endpoint.startswith("/dev/"):
+                hint = " (is this user in the device's group, e.g. dialout?)"
+            self.open_error = f"cannot open MAVLink endpoint {self.endpoint}: {exc}{hint}"
+            self.counters.inc("open_failed")
+            return self.open_error
+        self.open_error = None
+        return None
+
+    def _open_failed_log(self) -> None:
+        self._rlog.log("open", logging.ERROR, "%s; trying again every %g s",
+                       self.open_error, OPEN_RETRY_S)
 
     def close(self) -> None:
         """Stop the I/O thread and close the connection (idempotent)."""
@@ -173,7 +203,7 @@ class VehicleLink:
 
     def counters_snapshot(self) -> dict[str, int]:
         """Counters: messages, bad_data, bad_crc, bad_signature, other_sysid,
-        command_refused, command_timeout, link_lost, link_recovered, ..."""
+        command_refused, command_timeout, link_lost, link_recovered, open_failed, ..."""
         return self.counters.snapshot()
 
     @property
@@ -378,8 +408,15 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ I/O thread
     def _io_loop(self) -> None:
-        conn = self._conn
         while not self._stop.is_set():
+            if self._conn is None:  # not there at start (a USB autopilot still booting)
+                if self._stop.wait(OPEN_RETRY_S):
+                    continue
+                if self._open() is not None:
+                    self._open_failed_log()
+                    continue
+                log.info("MAVLink endpoint %s open", self.endpoint)
+            conn = self._conn
             try:
                 msg = conn.recv_msg()
             except Exception as exc:  # noqa: BLE001 - never let bad input kill the link

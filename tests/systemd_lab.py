@@ -9,7 +9,9 @@ addresses of ``deploy/config`` (192.168.50.10-13), so the shipped configs run wi
 their own addresses. ``run`` executes a command inside, ``path`` maps
 a path inside to one the test can read and write (``/proc/PID/root``).
 
-Needs root, ``unshare``, overlayfs and ``/lib/systemd/systemd``: :func:`unavailable_reason`
+Each lab runs in its own cgroup subtree (a cgroup namespace rooted at
+``pfleet-lab-*`` in each hierarchy systemd uses, unified or hybrid; removed on close). Needs root,
+``unshare``, overlayfs, that cgroup layout and ``/lib/systemd/systemd``: :func:`unavailable_reason`
 says which is missing, and a lab that does not reach "running" raises with the boot log.
 """
 
@@ -24,6 +26,26 @@ import time
 from pathlib import Path
 
 SYSTEMD = Path("/lib/systemd/systemd")
+_CG = Path("/sys/fs/cgroup")
+#: the machine's cgroup layout -> the hierarchies systemd uses there, and how the lab
+#: mounts its own view of them (the lab gets a subtree of each, removed on close)
+CGROUP_LAYOUTS = {
+    "unified": ((_CG,), "mount -t cgroup2 cgroup2 $R/sys/fs/cgroup\n"),
+    "hybrid": ((_CG / "systemd", _CG / "unified"),
+               "mount -t tmpfs -o mode=755 tmpfs $R/sys/fs/cgroup\n"
+               "mkdir $R/sys/fs/cgroup/unified $R/sys/fs/cgroup/systemd\n"
+               "mount -t cgroup2 cgroup2 $R/sys/fs/cgroup/unified\n"
+               "mount -t cgroup -o none,name=systemd cgroup $R/sys/fs/cgroup/systemd\n"),
+}
+
+
+def cgroup_layout() -> str | None:
+    """``"unified"`` (cgroup2 at /sys/fs/cgroup), ``"hybrid"`` (v1 name=systemd and v2
+    unified below it) or None (neither: the lab cannot run)."""
+    for name, (roots, _mounts) in CGROUP_LAYOUTS.items():
+        if all((r / "cgroup.procs").exists() for r in roots):
+            return name
+    return None
 #: the reference field setup's addresses (deploy/config/*.toml)
 FIELD_ADDRESSES = ("192.168.50.10", "192.168.50.11", "192.168.50.12", "192.168.50.13")
 
@@ -54,7 +76,8 @@ mount --rbind /sys $R/sys
 mount -o remount,bind,ro $R/sys        # as systemd-nspawn: udev and sysctl stay off,
 mount --bind $R/proc/sys $R/proc/sys    # the machine's kernel settings untouched
 mount -o remount,bind,ro $R/proc/sys
-mount -t tmpfs -o mode=755 tmpfs $R/run
+# its own cgroup tree: the lab's subtree of the machine's (cgroup namespace), fresh mounts
+{cgroup_mounts}mount -t tmpfs -o mode=755 tmpfs $R/run
 mount -t tmpfs -o mode=1777 tmpfs $R/tmp
 {binds}mkdir -p $R/etc/systemd/system
 cat > $R/etc/systemd/system/pfleet-lab.target <<'UNIT'
@@ -83,6 +106,8 @@ def unavailable_reason() -> str | None:
         return f"no {SYSTEMD} (make lab-deps installs systemd)"
     if "overlay" not in Path("/proc/filesystems").read_text():
         return "no overlayfs in this kernel"
+    if cgroup_layout() is None:
+        return "neither a unified nor a hybrid cgroup layout under /sys/fs/cgroup"
     return None
 
 
@@ -101,6 +126,7 @@ class SystemdLab:
         self.pid: int | None = None  # systemd, as seen from the host
         self._unshare: subprocess.Popen | None = None
         self._rw = None
+        self._cgroups: list[Path] = []
 
     @property
     def upper(self) -> Path:
@@ -116,6 +142,9 @@ class SystemdLab:
         subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256m,mode=755", "tmpfs", str(rw)],
                        check=True)
         self._rw: Path | None = rw
+        layout = cgroup_layout()
+        assert layout is not None, unavailable_reason()
+        roots, cgroup_mounts = CGROUP_LAYOUTS[layout]
         script = self.scratch / "boot.sh"
         script.write_text(_BOOT.format(root=root, rw=rw, target=_TARGET, systemd=SYSTEMD,
                                        binds="".join(
@@ -123,12 +152,21 @@ class SystemdLab:
                                            f'mount --bind "{host}" "$R{inside}"\n'
                                            f'mount -o remount,bind,ro "$R{inside}"\n'
                                            for host, inside in self.binds),
-                                       masked=" ".join(_MASKED)))
+                                       masked=" ".join(_MASKED),
+                                       cgroup_mounts=cgroup_mounts))
         script.chmod(0o755)
         self._console = open(self.scratch / "console.log", "wb")
+        self._cgroups = [h / f"pfleet-lab-{os.getpid()}-{id(self):x}" for h in roots]
+        for cg in self._cgroups:
+            cg.mkdir()
+
+        def enter_cgroups() -> None:  # in the child, before unshare: the namespace's root
+            for cg in self._cgroups:
+                (cg / "cgroup.procs").write_text(str(os.getpid()))
+
         self._unshare = subprocess.Popen(
-            ["unshare", "--mount", "--pid", "--fork", "--net", "--uts", "--ipc",
-             "--propagation", "private", str(script)],
+            ["unshare", "--mount", "--pid", "--fork", "--net", "--uts", "--ipc", "--cgroup",
+             "--propagation", "private", str(script)], preexec_fn=enter_cgroups,
             stdin=subprocess.DEVNULL, stdout=self._console, stderr=subprocess.STDOUT)
         try:
             self._wait_running()
@@ -189,6 +227,11 @@ class SystemdLab:
                 self._unshare.wait(10)
             self._unshare = None
         self.pid = None
+        for cg in self._cgroups:  # what the lab's systemd left: empty cgroups, deepest first
+            for dirpath, _dirs, _files in os.walk(cg, topdown=False):
+                with contextlib.suppress(OSError):
+                    os.rmdir(dirpath)
+        self._cgroups = []
         if self._rw is not None:
             subprocess.run(["umount", "--lazy", str(self._rw)], check=False)
             self._rw = None

@@ -45,6 +45,8 @@ SERVICES = ("pfleet-base.service", "pfleet-agent@a1.service", "pfleet-agent@a2.s
             "pfleet-target@t.service")
 SYSTEM_PYTHON = Path("/usr/bin/python3")
 TRACK_M = 8.0  # as tests/test_deploy_netns.py
+#: the agents' unit sets Nice=-5 (their filters ahead of other work), the others none
+NICE = {s: -5 if "agent@" in s else 0 for s in SERVICES}
 #: journal lines that mean the sandbox or the install is in the way
 TROUBLE = re.compile(r"Traceback|Permission denied|Operation not permitted|"
                      r"Read-only file system|No such file or directory")
@@ -161,13 +163,18 @@ def test_the_shipped_units_run_the_field_setup_under_systemd(lab: SystemdLab) ->
         assert st["Uid"].split() == [uid] * 4, (s, st["Uid"])
         assert st["NoNewPrivs"] == "1" and st["Seccomp"] == "2", (s, st)
         assert int(st["CapEff"], 16) == 0 and int(st["CapBnd"], 16) == 0, (s, st)
+        # the units' Nice= is applied before the capabilities go (field 19 of stat)
+        stat = lab.path(f"/proc/{pid}/stat").read_text()
+        nice = int(stat.rsplit(")", 1)[1].split()[16])
+        assert nice == NICE[s], (s, nice)
     for vid in ("base", *VEHICLES):
         (run,) = _runs(lab, vid)
         assert run.stat().st_uid == int(uid)
     written = [str(p.relative_to(lab.upper)) for p in lab.upper.rglob("*")
                if p.lstat().st_uid == int(uid)]
     assert written and all(w.startswith("var/lib/pfleet") for w in written), written
-    time.sleep(5.0)  # some tracking to record
+    time.sleep(8.0)  # some tracking to record
+    t_kill = time.time()
 
     # a killed agent is restarted, into a new run directory
     pid = lab.unit("pfleet-agent@a1.service", "MainPID")["MainPID"]
@@ -208,10 +215,13 @@ def test_the_shipped_units_run_the_field_setup_under_systemd(lab: SystemdLab) ->
     for vid in ("a1", "a2"):
         assert {f"pfleet/{vid}/filter/{f}/estimate" for f in ("pf", "pf-spread", "bayes")} \
             <= topics, topics
-    # a2 ran throughout (a1 restarted a few seconds before the stop): on the target by
-    # then (the area is 120 m x 80 m, a fix of two agents is good to ~1-3 m)
-    err = estimate_errors(recs, "a2", "pf-spread", t_stop - 3.0, t_stop)
-    assert len(err) >= 10 and max(err) < TRACK_M, err
+    # both on the target before a1 was killed (its restart starts its filters afresh,
+    # which the paper's particle mixing then carries into a2's for a while): the area is
+    # 120 m x 80 m, a fix of two agents is good to ~1-3 m
+    for vid in ("a1", "a2"):
+        err = estimate_errors(recs, vid, "pf-spread", t_kill - 3.0, t_kill)
+        print(f"{vid}: {len(err)} estimates, max error {max(err, default=0):.2f} m")
+        assert len(err) >= 10 and max(err) < TRACK_M, (vid, err)
 
 
 A1 = "pfleet-agent@a1.service"

@@ -415,6 +415,10 @@ class VehicleLink:
                 if self._open() is not None:
                     self._open_failed_log()
                     continue
+                if self._stop.is_set():  # closed while opening: close() saw no connection
+                    with contextlib.suppress(Exception):
+                        self._conn.close()
+                    break
                 log.info("MAVLink endpoint %s open", self.endpoint)
             conn = self._conn
             try:

@@ -487,6 +487,8 @@ class AgentCore:
                 slot.next_gossip_t += period
                 if slot.next_gossip_t < t:
                     slot.next_gossip_t = t + period
+            elif getattr(slot.est, "gossip_now", None) is not None and slot.est.gossip_now():
+                gossip = slot.est.consensus_payload()
             outputs.append(FilterOutput(
                 name, slot.cfg.kind, slot.cfg.key, slot.est.estimate(), reason is not None,
                 reason, tuple(senders), gossip, float(self._last_consensus(slot)),

@@ -199,8 +199,10 @@ def _fused_sentence(doc: dict) -> str:
             verb = "meets" if a["mean_recovery_s"] <= b["mean_recovery_s"] else "misses"
             parts.append(
                 f"so by the paper's definition it {verb} the goal of recovering as fast as "
-                "the grid on these runs (not reliably on fresh seeds: met on 4 of 9, "
-                "docs/estimators.md); above its own no-dropout figure it needs "
+                "the grid on these runs (not reliably on fresh seeds: on 30 of them, "
+                "2.56 s against the grid's 2.78 s on the same events, met on 18 of 30 "
+                "seeds, docs/estimators.md \"pf-fused catch-up\"); above its own "
+                "no-dropout figure it needs "
                 f"{a['mean_recovery_s'] - ca:+.2f} s against {b['mean_recovery_s'] - cb:+.2f} s"
                 f" for the grid, and its first sample back within 1.1x baseline comes after "
                 f"{fa:.2f} s against {fb:.2f} s; its undisturbed error takes {ca:.2f} s "

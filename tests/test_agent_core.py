@@ -239,3 +239,26 @@ def test_a_stale_target_state_is_no_ground_truth():
     bearings = [b for k in range(2, 6) for b in core.step(0.1 * k).bearings]
     want = np.arctan2(60.0, 50.0)  # from (-40, 0) to (10, 60), east-counterclockwise
     assert bearings and all(abs(b.bearing - want) < np.radians(10) for b in bearings)
+
+
+def test_after_a_dropout_pf_fused_catches_up_at_every_step():
+    """Starved, then restored: pf-fused's core gossips at every step until its resend
+    cycle covered the window (estimator's ``gossip_now``), the paper's filters keep 2 Hz."""
+    m = mission(starts={"a1": (-40.0, 0.0), "a2": (40.0, 0.0), "t": (10.0, 60.0)},
+                filters=[{"name": "pf", "kind": "pf", "params": {"num_particles": 300}},
+                         {"name": "fused", "kind": "pf-fused",
+                          "params": {"num_particles": 300}}])
+    a, b = AgentCore(*running("a1", 5, m)), AgentCore(*running("a2", 6, m))
+    a.on_own_state(0.0, np.array([-40.0, 0.0]), 0.0)
+    b.on_own_state(0.0, np.array([40.0, 0.0]), 0.0)
+    _run(a, b, 30)
+    _run(a, b, 30, t0=3.0, gossip=False)  # 3 s: both starved
+    outs = _run(a, b, 20, t0=6.0)
+    sends = {name: [k for k, (oa, _ob) in enumerate(outs) for f in oa.filters
+                    if f.name == name and f.gossip is not None] for name in ("pf", "fused")}
+    assert len(sends["pf"]) == 4  # 2 Hz over 2 s
+    fused = set(sends["fused"])
+    # the step after the first message back ends the starvation: then three in a row
+    assert any({k, k + 1, k + 2} <= fused for k in fused), sends
+    assert len(sends["fused"]) > len(sends["pf"]) + 2, sends
+

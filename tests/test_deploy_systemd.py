@@ -195,7 +195,6 @@ def test_the_shipped_units_run_the_field_setup_under_systemd(lab: SystemdLab) ->
     assert a9["ActiveState"] == "failed" and a9["NRestarts"] == "0", a9
 
     # a clean stop: SIGTERM, exit 0, well inside TimeoutStopSec
-    t_stop = time.time()
     t0 = time.monotonic()
     lab.run("systemctl", "stop", *SERVICES, timeout=60)
     stopped = time.monotonic() - t0

@@ -195,6 +195,55 @@ def test_bearings_missed_in_a_dropout_are_replayed_once_each():
     assert np.linalg.norm(b.estimate().mean - _static(0)) < 1.5
 
 
+def _bearing_steps(f, steps: int, gossip_every: int = 5) -> None:
+    """``steps`` steps of own bearings, a message every ``gossip_every`` (sent, lost)."""
+    for k in range(steps):
+        f.predict(AGENTS[0])
+        f.update_bearing(AGENTS[0], 1.0)
+        if k % gossip_every == 0:
+            f.consensus_payload()
+
+
+def test_after_a_dropout_a_catch_up_resends_the_window_within_a_second():
+    """Leaving dropout mode, ``gossip_now`` asks for a message at every step (catch_up_hz
+    10 = the step rate) until the resend cycle has covered the window once: 20 s of
+    bearings at 30 - 1 new = 29 old ones a message is 7 messages; then nothing but the
+    2 Hz schedule. Every message keeps the budget."""
+    (a,) = _pair(6)[:1]
+    _bearing_steps(a, 100)
+    a.set_dropout(True)
+    _bearing_steps(a, 150)  # a 15 s dropout: its messages are lost
+    assert not a.gossip_now()  # in dropout: the schedule only
+    a.set_dropout(False)
+    sent, messages = set(), 0
+    for _ in range(30):
+        a.predict(AGENTS[0])
+        a.update_bearing(AGENTS[0], 1.0)
+        if a.gossip_now():
+            p = a.consensus_payload()
+            assert p.seq.size <= a.bearings_per_msg
+            sent |= set(p.seq.tolist())
+            messages += 1
+            k_end = a._k
+    window = {s for s, k, *_ in a._own if k_end - a.history < k <= k_end}
+    assert window <= sent  # the whole window as it was at the last catch-up message
+    assert messages == 7, messages
+    assert not a.gossip_now()
+
+
+def test_no_catch_up_without_a_dropout_or_when_off():
+    (a,) = _pair(7)[:1]
+    (off,) = _pair(7, catch_up_hz=0.0)[:1]
+    for f in (a, off):
+        _bearing_steps(f, 50)
+        assert not f.gossip_now()  # never in dropout: nothing to catch up
+    off.set_dropout(True)
+    _bearing_steps(off, 50)
+    off.set_dropout(False)
+    off.predict(AGENTS[0])
+    assert not off.gossip_now()
+
+
 def test_gossip_carries_the_newest_bearings_first_and_at_most_the_budget():
     rng = np.random.default_rng(5)
     (a,) = _pair(5)[:1]

@@ -32,6 +32,9 @@ all kinds
 ``velocity_tau``   5.0                velocity damping time (s) of "cv"; 0 = undamped
 ``fuse_every_s``   0.4                least time between two reprocessings for received
                                       bearings (what comes sooner waits; docs/performance.md)
+``catch_up_hz``    10.0               after a dropout, gossip at this rate (capped at the
+                                      step rate) until the window is resent; 0 = off
+                                      (docs/estimators.md, "pf-fused catch-up")
 "bayes" only
 ``fusion``         "product"          "product" (paper) or "channel" (divides out common info)
 ``diffusion``      None               per-step diffusion coefficient a; None -> r_max^2/(54 s^2)
@@ -66,7 +69,7 @@ SPREAD_DEFAULTS: dict[str, Any] = {
 }
 FUSED_DEFAULTS: dict[str, Any] = {"history_s": 20.0, "bearings_per_msg": None,
                                   "motion": "cv", "accel_sigma": 2.0, "velocity_tau": 5.0,
-                                  "fuse_every_s": 0.4}
+                                  "fuse_every_s": 0.4, "catch_up_hz": 10.0}
 BAYES_DEFAULTS: dict[str, Any] = {
     "fusion": "product", "diffusion": None, "sparsify_rel": 1e-6, "floor": 1e-300,
     "peer_window_s": 1.0,
@@ -80,7 +83,7 @@ _INTS = {"M", "M_j", "bearings_per_msg"}
 _POSITIVE = {"sigma_deg", "v_max", "dt", "r_max_factor", "r_max", "tile_side", "M", "M_j",
              "spread_lambda0", "floor", "history_s", "bearings_per_msg", "accel_sigma",
              "fuse_every_s", "peer_window_s"}
-_NONNEGATIVE = {"spread_pad", "diffusion", "sparsify_rel", "velocity_tau"}
+_NONNEGATIVE = {"spread_pad", "diffusion", "sparsify_rel", "velocity_tau", "catch_up_hz"}
 
 
 class EstimatorConfigError(ValueError):
@@ -175,6 +178,7 @@ def make_estimator(
             bearings_per_msg=int(p["bearings_per_msg"]), motion=p["motion"],
             accel_sigma=p["accel_sigma"], v_max=p["v_max"],
             velocity_tau=p["velocity_tau"], fuse_every_s=p["fuse_every_s"],
+            catch_up_hz=p["catch_up_hz"],
         )
     extra = {k: p[k] for k in SPREAD_DEFAULTS} if kind == "pf-spread" else {}
     return ParticleFilter(

@@ -42,7 +42,11 @@ then older ones of the last ``history_s`` seconds in a cycle from newest to olde
 a receiver that lost messages gets every bearing of the window again within
 ``history / (bearings_per_msg - new per message)`` messages, without acknowledgements.
 Leaving dropout mode restarts the cycle at the newest bearing, so the first messages
-after a dropout carry the most recent history.
+after a dropout carry the most recent history, and starts a *catch-up*: a message every
+``1 / catch_up_hz`` s (10 Hz: every step; :meth:`gossip_now`, which the agent core asks
+between its scheduled messages) until the cycle has been through the whole window once,
+so a neighbour that missed a 15 s dropout has all of it within ~0.8 s instead of ~4 s
+at 2 Hz. Each message keeps the budget below; only the rate rises, for under a second.
 Each bearing costs 24 bytes on the wire (protocol/README.md); the default 30 keeps
 the message under ``pf``'s ParticleSubset of 100 particles.
 
@@ -135,6 +139,7 @@ class FusedParticleFilter:
         v_max: float = 2.0,
         velocity_tau: float = 5.0,
         fuse_every_s: float = 0.4,
+        catch_up_hz: float = 10.0,
     ) -> None:
         self.area, self.rng = area, rng
         self.M, self.sigma, self.r_max, self.dt = int(M), float(sigma), float(r_max), float(dt)
@@ -165,6 +170,12 @@ class FusedParticleFilter:
         self._cursor: int | None = None  # resend cycle: continue below this seq
         self._seen: dict[str, dict[int, int]] = {}  # sender -> {seq: step}
         self._dropout = False
+        # after a dropout: gossip every 1 / catch_up_hz s until the resend cycle has been
+        # through the window once (0: off)
+        self._catch_up_steps = (max(1, int(round(1.0 / (catch_up_hz * dt))))
+                                if catch_up_hz > 0 else 0)
+        self._catching_up = False
+        self._last_payload_k = -(10**9)
         self._due: int | None = None  # oldest step of filed bearings not yet replayed
         self._due_now: list[tuple[float, float, float, float]] = []  # ... if it is this one
         self._fused_at = -(10**9)  # step of the last reprocessing
@@ -249,6 +260,7 @@ class FusedParticleFilter:
         older = [b for b in reversed(own) if b[0] <= self._last_sent]  # newest first
         room = n_max - len(new)
         pick = list(new)
+        resent_all = not older  # this message reaches the window's oldest bearing
         if room > 0 and older:
             if room >= len(older):
                 pick += older
@@ -257,6 +269,10 @@ class FusedParticleFilter:
                 if self._cursor is not None:
                     start = next((i for i, b in enumerate(older) if b[0] < self._cursor), 0)
                 pick += [older[(start + i) % len(older)] for i in range(room)]
+                resent_all = start + room >= len(older)
+        if resent_all:
+            self._catching_up = False
+        self._last_payload_k = self._k
         if pick:  # the cycle goes on below the last bearing sent
             self._cursor = pick[-1][0]
         if own:
@@ -360,7 +376,13 @@ class FusedParticleFilter:
         """
         if self._dropout and not active:
             self._cursor = None
+            self._catching_up = self._catch_up_steps > 0
         self._dropout = bool(active)
+
+    def gossip_now(self) -> bool:
+        """Whether a message should go out now, before the gossip schedule's next one:
+        catching up after a dropout (``catch_up_hz``)."""
+        return self._catching_up and self._k - self._last_payload_k >= self._catch_up_steps
 
     def estimate(self) -> Estimate:
         p = self._p[:, :2].astype(np.float64)

@@ -203,6 +203,11 @@ def _default_factory() -> EstimatorFactory:
     return make_estimator
 
 
+def _never() -> bool:
+    """``gossip_now`` of the filters that gossip on their schedule only."""
+    return False
+
+
 class AgentCore:
     """One agent's filters, simulated sensor and receiver-side link emulator."""
 
@@ -487,7 +492,7 @@ class AgentCore:
                 slot.next_gossip_t += period
                 if slot.next_gossip_t < t:
                     slot.next_gossip_t = t + period
-            elif getattr(slot.est, "gossip_now", None) is not None and slot.est.gossip_now():
+            elif getattr(slot.est, "gossip_now", _never)():  # pf-fused's catch-up
                 gossip = slot.est.consensus_payload()
             outputs.append(FilterOutput(
                 name, slot.cfg.kind, slot.cfg.key, slot.est.estimate(), reason is not None,

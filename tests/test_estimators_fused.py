@@ -231,6 +231,21 @@ def test_after_a_dropout_a_catch_up_resends_the_window_within_a_second():
     assert not a.gossip_now()
 
 
+def test_a_catch_up_ends_when_the_window_fits_in_one_message():
+    """A short window (a slow sensor, or soon after the start): the first message after
+    the dropout holds all of it, and the catch-up ends there."""
+    (a,) = _pair(8)[:1]
+    _bearing_steps(a, 12)
+    a.set_dropout(True)
+    _bearing_steps(a, 12)
+    a.set_dropout(False)
+    a.predict(AGENTS[0])
+    assert a.gossip_now()
+    assert a.consensus_payload().seq.size == 24  # every bearing it has
+    a.predict(AGENTS[0])
+    assert not a.gossip_now()
+
+
 def test_no_catch_up_without_a_dropout_or_when_off():
     (a,) = _pair(7)[:1]
     (off,) = _pair(7, catch_up_hz=0.0)[:1]

@@ -264,6 +264,7 @@ class FusedParticleFilter:
         if room > 0 and older:
             if room >= len(older):
                 pick += older
+                resent_all = True
             else:
                 start = 0
                 if self._cursor is not None:

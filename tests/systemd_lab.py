@@ -9,10 +9,12 @@ addresses of ``deploy/config`` (192.168.50.10-13), so the shipped configs run wi
 their own addresses. ``run`` executes a command inside, ``path`` maps
 a path inside to one the test can read and write (``/proc/PID/root``).
 
-Each lab runs in its own cgroup subtree (a cgroup namespace rooted at
-``pfleet-lab-*`` in each hierarchy systemd uses, unified or hybrid; removed on close). Needs root,
-``unshare``, overlayfs, that cgroup layout and ``/lib/systemd/systemd``: :func:`unavailable_reason`
-says which is missing, and a lab that does not reach "running" raises with the boot log.
+Each lab runs in its own cgroup subtree (a cgroup namespace rooted at ``pfleet-lab-*``
+in each hierarchy systemd uses, unified or hybrid; removed on close). Needs root,
+``unshare``, overlayfs, that cgroup layout and ``/lib/systemd/systemd``:
+:func:`unavailable_reason` says which is missing, and a lab that cannot be set up or
+does not reach "running" raises :class:`LabUnavailable` with the boot log (the machine
+cannot host one: tests skip with it).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+from typing import IO
 
 SYSTEMD = Path("/lib/systemd/systemd")
 _CG = Path("/sys/fs/cgroup")
@@ -95,6 +98,10 @@ _MASKED = ("systemd-modules-load.service", "systemd-binfmt.service",
            "proc-sys-fs-binfmt_misc.automount", "systemd-remount-fs.service")
 
 
+class LabUnavailable(RuntimeError):
+    """The lab could not be set up or booted here (nothing of pfleet's is involved)."""
+
+
 def unavailable_reason() -> str | None:
     """Why a systemd lab cannot run here, or None."""
     if os.geteuid() != 0:
@@ -127,6 +134,7 @@ class SystemdLab:
         self._unshare: subprocess.Popen | None = None
         self._rw = None
         self._cgroups: list[Path] = []
+        self._console: IO[bytes] | None = None
 
     @property
     def upper(self) -> Path:
@@ -139,8 +147,10 @@ class SystemdLab:
         root.mkdir(parents=True)
         rw.mkdir()
         # the overlay's writes, on a tmpfs mounted here, so the test can see ``upper``
-        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256m,mode=755", "tmpfs", str(rw)],
-                       check=True)
+        mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256m,mode=755", "tmpfs",
+                                  str(rw)], capture_output=True, text=True)
+        if mounted.returncode != 0:
+            raise LabUnavailable(f"cannot mount a tmpfs: {mounted.stderr.strip()}")
         self._rw: Path | None = rw
         layout = cgroup_layout()
         assert layout is not None, unavailable_reason()
@@ -155,10 +165,14 @@ class SystemdLab:
                                        masked=" ".join(_MASKED),
                                        cgroup_mounts=cgroup_mounts))
         script.chmod(0o755)
-        self._console = open(self.scratch / "console.log", "wb")
+        self._console = open(self.scratch / "console.log", "wb")  # noqa: SIM115 - close()
         self._cgroups = [h / f"pfleet-lab-{os.getpid()}-{id(self):x}" for h in roots]
-        for cg in self._cgroups:
-            cg.mkdir()
+        try:
+            for cg in self._cgroups:
+                cg.mkdir()
+        except OSError as e:
+            self.close()
+            raise LabUnavailable(f"cannot make the lab's cgroup: {e}") from e
 
         def enter_cgroups() -> None:  # in the child, before unshare: the namespace's root
             for cg in self._cgroups:
@@ -179,19 +193,40 @@ class SystemdLab:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _systemd_pid(self) -> int | None:
+    def _init_pid(self) -> int | None:
+        """PID 1 of the lab's pid namespace (the boot script, then systemd), host view."""
         assert self._unshare is not None
         kids = Path(f"/proc/{self._unshare.pid}/task/{self._unshare.pid}/children")
         try:
             pids = kids.read_text().split()
         except OSError:
             return None
-        for pid in pids:
+        return int(pids[0]) if pids else None
+
+    def _kill_namespace(self) -> None:
+        """SIGKILL the lab's init (systemd or the boot script): the kernel then ends every
+        process of its pid namespace, and unshare exits."""
+        assert self._unshare is not None
+        for _ in range(100):  # the init may not be forked yet
+            init = self._init_pid()
+            if init is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(init, signal.SIGKILL)
             try:
-                if Path(f"/proc/{pid}/exe").resolve() == SYSTEMD.resolve():
-                    return int(pid)
-            except OSError:
+                self._unshare.wait(0.1)
+                return
+            except subprocess.TimeoutExpired:
                 continue
+        self._unshare.kill()
+        self._unshare.wait(5)
+
+    def _systemd_pid(self) -> int | None:
+        pid = self._init_pid()
+        try:
+            if pid is not None and Path(f"/proc/{pid}/exe").resolve() == SYSTEMD.resolve():
+                return pid
+        except OSError:
+            pass
         return None
 
     def _wait_running(self) -> None:
@@ -200,31 +235,30 @@ class SystemdLab:
         while time.monotonic() < deadline:
             assert self._unshare is not None
             if self._unshare.poll() is not None:
-                raise RuntimeError(f"systemd lab exited {self._unshare.returncode}: "
-                                   f"{self.console()}")
+                raise LabUnavailable(f"systemd lab exited {self._unshare.returncode}: "
+                                     f"{self.console()}")
             self.pid = self.pid or self._systemd_pid()
             if self.pid is not None:
                 state = self.run("systemctl", "is-system-running", check=False).stdout.strip()
                 if state in ("running", "degraded"):
                     return
             time.sleep(0.3)
-        raise RuntimeError(f"systemd lab not running after {self.boot_timeout:.0f} s "
-                           f"(state {state!r}): {self.console()}")
+        raise LabUnavailable(f"systemd lab not running after {self.boot_timeout:.0f} s "
+                             f"(state {state!r}): {self.console()}")
 
     def _field_addresses(self) -> None:
         for a in FIELD_ADDRESSES:  # on lo: no dummy or veth driver needed
             self.run("ip", "addr", "add", f"{a}/32", "dev", "lo")
 
     def close(self) -> None:
-        if self.pid is not None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.pid, signal.SIGRTMIN + 4)  # systemd: power off
         if self._unshare is not None:
+            if self.pid is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.pid, signal.SIGRTMIN + 4)  # systemd: power off
             try:
-                self._unshare.wait(20)
+                self._unshare.wait(20 if self.pid is not None else 0.2)
             except subprocess.TimeoutExpired:
-                self._unshare.kill()  # --fork's child (systemd) dies with its namespace
-                self._unshare.wait(10)
+                self._kill_namespace()
             self._unshare = None
         self.pid = None
         for cg in self._cgroups:  # what the lab's systemd left: empty cgroups, deepest first
@@ -235,7 +269,7 @@ class SystemdLab:
         if self._rw is not None:
             subprocess.run(["umount", "--lazy", str(self._rw)], check=False)
             self._rw = None
-        if not self._console.closed:
+        if self._console is not None and not self._console.closed:
             self._console.close()
 
     # -- use ----------------------------------------------------------------------
@@ -265,5 +299,6 @@ class SystemdLab:
                         check=False).stdout
 
     def console(self) -> str:
-        self._console.flush()
+        if self._console is not None and not self._console.closed:
+            self._console.flush()
         return (self.scratch / "console.log").read_text(errors="replace")[-4000:]

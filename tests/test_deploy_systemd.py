@@ -33,7 +33,7 @@ from pathlib import Path
 import pytest
 
 from tests.netns_lab import estimate_errors, fleet_keys, read_records
-from tests.systemd_lab import SystemdLab, unavailable_reason
+from tests.systemd_lab import LabUnavailable, SystemdLab, unavailable_reason
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
@@ -137,9 +137,16 @@ def lab(tmp_path: Path) -> Iterator[SystemdLab]:
     keys = fleet_keys(tmp_path)
     deps = Path(sysconfig.get_paths()["purelib"])
     binds = {ROOT: "/opt/pfleet/src", deps: "/opt/pfleet/deps"}
-    with SystemdLab(tmp_path / "lab", binds=binds) as booted:
+    booted = SystemdLab(tmp_path / "lab", binds=binds)
+    try:
+        booted.__enter__()
+    except LabUnavailable as e:  # this machine cannot host one (not pfleet's doing)
+        pytest.skip(f"systemd lab unavailable: {str(e)[:500]}")
+    try:
         _install(booted, keys)
         yield booted
+    finally:
+        booted.close()
 
 
 def test_the_shipped_units_run_the_field_setup_under_systemd(lab: SystemdLab) -> None:

@@ -45,7 +45,7 @@ Leaving dropout mode restarts the cycle at the newest bearing, so the first mess
 after a dropout carry the most recent history, and starts a *catch-up*: a message every
 ``1 / catch_up_hz`` s (10 Hz: every step; :meth:`gossip_now`, which the agent core asks
 between its scheduled messages) until the cycle has been through the whole window once,
-so a neighbour that missed a 15 s dropout has all of it within ~0.8 s instead of ~4 s
+so a neighbour that missed a 15 s dropout has all of it within ~0.7 s instead of ~4 s
 at 2 Hz. Each message keeps the budget below; only the rate rises, for under a second.
 Each bearing costs 24 bytes on the wire (protocol/README.md); the default 30 keeps
 the message under ``pf``'s ParticleSubset of 100 particles.

@@ -91,7 +91,16 @@ mkdir -p $R/oldroot
 cd $R
 pivot_root . oldroot
 umount -l /oldroot
-exec env container=pfleet-lab {systemd} --system --unit=pfleet-lab.target
+{first_boot}exec env container=pfleet-lab {systemd} --system --unit={unit}
+"""
+#: multi-user mode, first boot only: the machine's own enabled services (postgres, avahi,
+#: ...) are not the lab's (removed in the overlay: whiteouts, the machine untouched);
+#: what a test enables goes there and survives the lab's reboots
+_FIRST_BOOT = """if [ ! -e /etc/systemd/system/.pfleet-lab-booted ]; then  # after pivot_root: /
+  rm -rf /etc/systemd/system/multi-user.target.wants
+  mkdir -p /etc/systemd/system/multi-user.target.wants
+  : > /etc/systemd/system/.pfleet-lab-booted
+fi
 """
 #: units that would act on the machine's kernel, not the lab's (modules, binfmt)
 _MASKED = ("systemd-modules-load.service", "systemd-binfmt.service",
@@ -122,12 +131,16 @@ class SystemdLab:
     """``with SystemdLab(tmp_path, binds={repo: "/opt/src"}) as lab: lab.run("systemctl", ...)``.
 
     ``binds``: host directories shown read-only at the given paths inside (e.g. the
-    source tree and its dependencies); everything else is the overlay.
+    source tree and its dependencies); everything else is the overlay. ``multi_user``:
+    boot multi-user.target (what ``systemctl enable`` hooks into; the machine's own
+    enabled services left out) instead of the minimal ``pfleet-lab.target``, so that
+    :meth:`reboot` starts what a test enabled, as a boat's boot does.
     """
 
     def __init__(self, scratch: Path, binds: dict[Path, str] | None = None,
-                 boot_timeout: float = 60.0) -> None:
+                 boot_timeout: float = 60.0, multi_user: bool = False) -> None:
         self.scratch = Path(scratch)
+        self.multi_user = multi_user
         self.binds = [(Path(h).resolve(), i) for h, i in (binds or {}).items()]
         self.boot_timeout = boot_timeout
         self.pid: int | None = None  # systemd, as seen from the host
@@ -155,16 +168,17 @@ class SystemdLab:
         layout = cgroup_layout()
         assert layout is not None, unavailable_reason()
         roots, cgroup_mounts = CGROUP_LAYOUTS[layout]
-        script = self.scratch / "boot.sh"
-        script.write_text(_BOOT.format(root=root, rw=rw, target=_TARGET, systemd=SYSTEMD,
-                                       binds="".join(
-                                           f'mkdir -p "$R{inside}"\n'
-                                           f'mount --bind "{host}" "$R{inside}"\n'
-                                           f'mount -o remount,bind,ro "$R{inside}"\n'
-                                           for host, inside in self.binds),
-                                       masked=" ".join(_MASKED),
-                                       cgroup_mounts=cgroup_mounts))
-        script.chmod(0o755)
+        self._script = self.scratch / "boot.sh"
+        self._script.write_text(_BOOT.format(
+            root=root, rw=rw, target=_TARGET, systemd=SYSTEMD, cgroup_mounts=cgroup_mounts,
+            binds="".join(f'mkdir -p "$R{inside}"\n'
+                          f'mount --bind "{host}" "$R{inside}"\n'
+                          f'mount -o remount,bind,ro "$R{inside}"\n'
+                          for host, inside in self.binds),
+            masked=" ".join(_MASKED),
+            unit="multi-user.target" if self.multi_user else "pfleet-lab.target",
+            first_boot=_FIRST_BOOT if self.multi_user else ""))
+        self._script.chmod(0o755)
         self._console = open(self.scratch / "console.log", "wb")  # noqa: SIM115 - close()
         self._cgroups = [h / f"pfleet-lab-{os.getpid()}-{id(self):x}" for h in roots]
         try:
@@ -173,22 +187,32 @@ class SystemdLab:
         except OSError as e:
             self.close()
             raise LabUnavailable(f"cannot make the lab's cgroup: {e}") from e
+        try:
+            self._boot()
+        except BaseException:
+            self.close()
+            raise
+        return self
 
+    def _boot(self) -> None:
+        """Start systemd on the overlay (what earlier boots wrote is still there)."""
         def enter_cgroups() -> None:  # in the child, before unshare: the namespace's root
             for cg in self._cgroups:
                 (cg / "cgroup.procs").write_text(str(os.getpid()))
 
         self._unshare = subprocess.Popen(
             ["unshare", "--mount", "--pid", "--fork", "--net", "--uts", "--ipc", "--cgroup",
-             "--propagation", "private", str(script)], preexec_fn=enter_cgroups,
+             "--propagation", "private", str(self._script)], preexec_fn=enter_cgroups,
             stdin=subprocess.DEVNULL, stdout=self._console, stderr=subprocess.STDOUT)
-        try:
-            self._wait_running()
-            self._field_addresses()
-        except BaseException:
-            self.close()
-            raise
-        return self
+        self._wait_running()
+        self._field_addresses()
+
+    def reboot(self) -> None:
+        """Power the lab off and boot it again: a boat's power cycle. The disk (the
+        overlay) is kept; /run, /tmp and every process are not."""
+        self._power_off()
+        self._empty_cgroups(keep_roots=True)
+        self._boot()
 
     def __exit__(self, *exc) -> None:
         self.close()
@@ -250,7 +274,7 @@ class SystemdLab:
         for a in FIELD_ADDRESSES:  # on lo: no dummy or veth driver needed
             self.run("ip", "addr", "add", f"{a}/32", "dev", "lo")
 
-    def close(self) -> None:
+    def _power_off(self) -> None:
         if self._unshare is not None:
             if self.pid is not None:
                 with contextlib.suppress(ProcessLookupError):
@@ -261,10 +285,19 @@ class SystemdLab:
                 self._kill_namespace()
             self._unshare = None
         self.pid = None
-        for cg in self._cgroups:  # what the lab's systemd left: empty cgroups, deepest first
+
+    def _empty_cgroups(self, keep_roots: bool = False) -> None:
+        """What the lab's systemd left: empty cgroups, deepest first."""
+        for cg in self._cgroups:
             for dirpath, _dirs, _files in os.walk(cg, topdown=False):
+                if keep_roots and Path(dirpath) == cg:
+                    continue
                 with contextlib.suppress(OSError):
                     os.rmdir(dirpath)
+
+    def close(self) -> None:
+        self._power_off()
+        self._empty_cgroups()
         self._cgroups = []
         if self._rw is not None:
             subprocess.run(["umount", "--lazy", str(self._rw)], check=False)

@@ -20,6 +20,7 @@ mission; a killed agent is restarted into a new run directory; a configuration e
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -128,8 +129,8 @@ def _runs(lab: SystemdLab, vid: str) -> list[Path]:
     return sorted(lab.path("/var/lib/pfleet/runs").glob(f"*-{vid}"))
 
 
-@pytest.fixture
-def lab(tmp_path: Path) -> Iterator[SystemdLab]:
+@contextlib.contextmanager
+def _installed_lab(tmp_path: Path, multi_user: bool = False) -> Iterator[SystemdLab]:
     """A booted systemd lab with pfleet, the fleet keys, configs and units installed."""
     reason = _skip_reason()
     if reason is not None:
@@ -137,7 +138,7 @@ def lab(tmp_path: Path) -> Iterator[SystemdLab]:
     keys = fleet_keys(tmp_path)
     deps = Path(sysconfig.get_paths()["purelib"])
     binds = {ROOT: "/opt/pfleet/src", deps: "/opt/pfleet/deps"}
-    booted = SystemdLab(tmp_path / "lab", binds=binds)
+    booted = SystemdLab(tmp_path / "lab", binds=binds, multi_user=multi_user)
     try:
         booted.__enter__()
     except LabUnavailable as e:  # this machine cannot host one (not pfleet's doing)
@@ -147,6 +148,12 @@ def lab(tmp_path: Path) -> Iterator[SystemdLab]:
         yield booted
     finally:
         booted.close()
+
+
+@pytest.fixture
+def lab(tmp_path: Path) -> Iterator[SystemdLab]:
+    with _installed_lab(tmp_path) as booted:
+        yield booted
 
 
 def test_the_shipped_units_run_the_field_setup_under_systemd(lab: SystemdLab) -> None:
@@ -333,3 +340,75 @@ def test_a_serial_port_the_service_may_not_open_is_reported_and_tried_again(
     fresh = [r for r in recs if r.topic == "pfleet/a1/state" and not r.message.stale
              and r.log_time_ns / 1e9 > t_fix]
     assert len(fresh) >= 5, len(fresh)  # 5 Hz, within ~3 s of the line opening
+
+
+_SIM_UNIT = """[Unit]
+Description=the autopilot of {vid} (pfleet vehicle-sim, test only)
+[Service]
+ExecStart={command}
+[Install]
+WantedBy=multi-user.target
+"""
+
+
+def test_an_enabled_fleet_starts_at_boot_and_a_boat_rebooted_alone_tracks_on(
+        tmp_path: Path) -> None:
+    """``systemctl enable``, then power cycles: at boot the enabled units start by
+    themselves (their ``[Install]`` section) and the fleet runs its mission; the boats
+    then reboot without the base station (disabled) and go on tracking from the
+    mission each cached on its disk, into a new run directory per boot."""
+    from agent.geo import LocalFrame
+    from agent.mission import parse
+
+    mission = parse((DEPLOY / "config" / "mission.toml").read_text())
+    frame = LocalFrame(*mission.datum)
+    with _installed_lab(tmp_path, multi_user=True) as lab:
+        for vid in VEHICLES:  # the autopilots, as units that start at boot too
+            v = mission.vehicle(vid)
+            lat, lon = (float(x) for x in frame.to_latlon(*v.start))
+            command = (f"/opt/pfleet/bin/pfleet vehicle-sim --id {vid} --sysid {v.sysid} "
+                       f"--mavlink udpout:127.0.0.1:{PORTS[vid]} --lat {lat:.9f} "
+                       f"--lon {lon:.9f} --heading {v.heading_deg} "
+                       f"--signing-key-file /var/tmp/fleet-keys/{vid}.mavlink.key")
+            lab.path(f"/etc/systemd/system/sim-{vid}.service").write_text(
+                _SIM_UNIT.format(vid=vid, command=command))
+        sims = [f"sim-{v}.service" for v in VEHICLES]
+        lab.run("systemctl", "enable", *SERVICES, *sims)
+        assert all(lab.unit(s, "ActiveState")["ActiveState"] == "inactive" for s in SERVICES)
+
+        lab.reboot()  # nothing started by hand from here on
+        boot = lambda s: lab.run("journalctl", "-b", "--no-pager", "-o", "cat", "-u", s,  # noqa: E731
+                                 check=False).stdout[-2000:]
+        _wait("every service up at boot", lambda: all(
+            lab.unit(s, "SubState")["SubState"] == "running" for s in SERVICES), 30,
+            lambda: {s: boot(s) for s in SERVICES})
+        _wait("the mission accepted by every vehicle", lambda: all(
+            lab.path(f"/var/lib/pfleet/runs/{v}.mission").exists() for v in VEHICLES), 60,
+            lambda: {s: boot(s) for s in SERVICES})
+        time.sleep(3.0)
+
+        lab.run("systemctl", "disable", "pfleet-base.service")
+        lab.reboot()  # the boats power-cycle; the base station stays off
+        agents = [s for s in SERVICES if "agent@" in s or "target@" in s]
+        _wait("the boats up again", lambda: all(
+            lab.unit(s, "SubState")["SubState"] == "running" for s in agents), 30,
+            lambda: {s: boot(s) for s in agents})
+        assert lab.unit("pfleet-base.service", "ActiveState")["ActiveState"] == "inactive"
+        for s in agents:
+            _wait(f"{s} on its cached mission", lambda s=s: "running mission" in boot(s), 20,
+                  lambda s=s: boot(s))
+        time.sleep(8.0)  # from the uniform prior again: converge and track
+        t_end = time.time()
+        lab.run("systemctl", "stop", *agents, *sims, timeout=60)
+        runs = {v: _runs(lab, v) for v in ("base", *VEHICLES)}
+        recs = read_records(runs["a1"][-1] / "a1.mcap")
+    assert len(runs["base"]) == 1 and all(len(runs[v]) == 2 for v in VEHICLES), runs
+    # a1 heard a2's gossip and the target's state, and tracked, with no base station
+    topics = {r.topic for r in recs}
+    assert {"pfleet/t/state", "pfleet/a2/filter/pf-spread/particles"} <= topics, topics
+    # the grid: from the uniform prior the particle filters' mixing takes from seconds to
+    # minutes to converge (docs/estimators.md, "From the uniform start"), the product ~1 s
+    err = estimate_errors(recs, "a1", "bayes", t_end - 3.0, t_end)
+    print(f"a1 after a reboot without the base station: max error {max(err, default=0):.2f} m")
+    assert len(err) >= 10 and max(err) < TRACK_M, err
+

@@ -7,9 +7,11 @@ be checked against (and regenerated from) the logs:
   else ``base.mcap``);
 * per agent and filter (``<agent>.mcap``): the estimates the agent published; error =
   distance of the estimate's ``mean`` (and ``tiled_mean``) from the truth at the
-  estimate's time (linear interpolation); ``rmse`` / ``max_error`` over the estimates
-  after the warm-up (``warmup_s`` after the agent's first estimate: the filters start
-  from a uniform prior over the search area), ``rmse_all`` over all of them;
+  estimate's time (linear interpolation); ``estimates`` counts every one, the errors
+  only those the truth covers (not the last instants of a run the target left first);
+  ``rmse`` / ``max_error`` over the estimates after the warm-up (``warmup_s`` after the
+  agent's first estimate: the filters start from a uniform prior over the search area),
+  ``rmse_all`` over all of them;
 * consensus ``received``: gossip records from other agents for that filter (every
   message the agent took off the mesh is recorded, dropped ones included);
   ``dropped``: the agent's ``local/<id>/drop`` records for that filter (link emulator);
@@ -137,12 +139,15 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
                         and info.owner != a:  # publish time: its arrival (agent/node.py)
                     heard.append((r.publish_time_ns / 1e9, info.owner, info.kind))
                 if isinstance(m, Estimate) and m.agent == a:
+                    # every estimate counts; its error only where the truth covers its
+                    # time (not in the last instants of a run the target left first)
                     p = _interp(times, pts, m.time)
+                    err = terr = None
                     if p is not None:
                         err = math.hypot(float(m.mean[0]) - p[0], float(m.mean[1]) - p[1])
                         terr = math.hypot(float(m.tiled_mean[0]) - p[0],
                                           float(m.tiled_mean[1]) - p[1])
-                        est[m.filter].append((m.time, err, terr))
+                    est[m.filter].append((m.time, err, terr))
                 elif (info is not None and info.kind in ("particles", "tiles")
                       and info.owner != a and info.filter is not None):
                     received[info.filter] += 1
@@ -166,7 +171,7 @@ def summarize(run_dir: str | Path, agents: list[str], target: str, filters: list
                 "agent": a, "filter": f,
                 "estimates": len(e),
                 "rmse": _rms([x[1] for x in kept]),
-                "max_error": max((x[1] for x in kept), default=None),
+                "max_error": max((x[1] for x in kept if x[1] is not None), default=None),
                 "rmse_tiled": _rms([x[2] for x in kept]),
                 "rmse_all": _rms([x[1] for x in e]),
                 "consensus_received": received.get(f, 0),
@@ -197,8 +202,10 @@ def _outage_row(o: Outage, t0: float) -> dict[str, Any]:
             "length": None if o.end is None else round(o.end - o.start, 3)}
 
 
-def _rms(xs: list[float]) -> float | None:
-    return math.sqrt(sum(x * x for x in xs) / len(xs)) if xs else None
+def _rms(xs: list[float | None]) -> float | None:
+    """Root mean square of the known values (None: no truth at that time)."""
+    known = [x for x in xs if x is not None]
+    return math.sqrt(sum(x * x for x in known) / len(known)) if known else None
 
 
 def overrun_line(rows: list[dict[str, Any]]) -> str | None:

@@ -88,3 +88,28 @@ def test_the_printed_table_says_why_an_rmse_is_missing():
     assert "no estimate after the 10 s warm-up" in table({"rows": [row], "warmup_s": 10.0})
     scored = dict(row, rmse=1.0, max_error=2.0, rmse_tiled=1.0)
     assert "warm-up" not in table({"rows": [scored], "warmup_s": 10.0})
+
+
+def test_every_estimate_counts_but_only_those_the_truth_covers_have_an_error(tmp_path):
+    """The target's node stopped first: a1's last estimates have no truth to compare
+    with. They count in ``estimates`` (what a1 published), not in the RMSE (a loopback
+    run once had 405 estimates in its log and 401 in its summary)."""
+    import numpy as np
+
+    from basestation.summary import summarize
+    from protocol import Estimate, VehicleState
+
+    with LogWriter(tmp_path / "t.mcap") as w:
+        for i in range(51):  # truth 0 .. 10 s at (0, 0)
+            w.write(K.state("t"), VehicleState("t", "target", i / 5, 0.0, 0.0, 42.0, -71.0,
+                                               0.0, 0.0, 0.0, 3, False), int(i / 5 * 1e9))
+    with LogWriter(tmp_path / "a1.mcap") as w:
+        for i in range(120):  # estimates 0 .. 11.9 s, 3 m off
+            t = i / 10
+            e = Estimate("a1", "pf", t, np.array([3.0, 0.0]), np.eye(2),
+                         np.array([3.0, 0.0]), None, 0.0, False)
+            w.write(K.estimate("a1", "pf"), e, int(t * 1e9))
+    (row,) = summarize(tmp_path, ["a1"], "t", ["pf"], t0=0.0, warmup_s=0.0)["rows"]
+    assert row["estimates"] == 120
+    assert row["rmse"] == row["rmse_all"] == row["max_error"] == 3.0
+

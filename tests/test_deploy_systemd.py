@@ -98,19 +98,24 @@ def _install(lab: SystemdLab, keys: Path) -> None:
     lab.run("systemctl", "daemon-reload")
 
 
-def _start_simulator(lab: SystemdLab, vid: str, mavlink: str) -> None:
-    """``vid``'s autopilot: ``pfleet vehicle-sim`` as a transient unit on ``mavlink``,
-    signing with the vehicle's MAVLink key, at its mission start."""
+def _simulator(vid: str, mavlink: str) -> list[str]:
+    """``vid``'s autopilot: the ``pfleet vehicle-sim`` command on ``mavlink``, signing
+    with the vehicle's MAVLink key, at its mission start."""
     from agent.geo import LocalFrame
     from agent.mission import parse
 
     mission = parse((DEPLOY / "config" / "mission.toml").read_text())
     v = mission.vehicle(vid)
     lat, lon = (float(x) for x in LocalFrame(*mission.datum).to_latlon(*v.start))
-    lab.run("systemd-run", f"--unit=sim-{vid}", "--collect", "/opt/pfleet/bin/pfleet",
-            "vehicle-sim", "--id", vid, "--sysid", str(v.sysid), "--mavlink", mavlink,
-            "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}", "--heading", str(v.heading_deg),
-            "--signing-key-file", f"/var/tmp/fleet-keys/{vid}.mavlink.key")
+    return ["/opt/pfleet/bin/pfleet", "vehicle-sim", "--id", vid, "--sysid", str(v.sysid),
+            "--mavlink", mavlink, "--lat", f"{lat:.9f}", "--lon", f"{lon:.9f}",
+            "--heading", str(v.heading_deg),
+            "--signing-key-file", f"/var/tmp/fleet-keys/{vid}.mavlink.key"]
+
+
+def _start_simulator(lab: SystemdLab, vid: str, mavlink: str) -> None:
+    """:func:`_simulator` as a transient unit ``sim-<vid>``."""
+    lab.run("systemd-run", f"--unit=sim-{vid}", "--collect", *_simulator(vid, mavlink))
 
 
 def _wait(what: str, ok, timeout: float, why=lambda: "") -> None:
@@ -357,19 +362,9 @@ def test_an_enabled_fleet_starts_at_boot_and_a_boat_rebooted_alone_tracks_on(
     themselves (their ``[Install]`` section) and the fleet runs its mission; the boats
     then reboot without the base station (disabled) and go on tracking from the
     mission each cached on its disk, into a new run directory per boot."""
-    from agent.geo import LocalFrame
-    from agent.mission import parse
-
-    mission = parse((DEPLOY / "config" / "mission.toml").read_text())
-    frame = LocalFrame(*mission.datum)
     with _installed_lab(tmp_path, multi_user=True) as lab:
         for vid in VEHICLES:  # the autopilots, as units that start at boot too
-            v = mission.vehicle(vid)
-            lat, lon = (float(x) for x in frame.to_latlon(*v.start))
-            command = (f"/opt/pfleet/bin/pfleet vehicle-sim --id {vid} --sysid {v.sysid} "
-                       f"--mavlink udpout:127.0.0.1:{PORTS[vid]} --lat {lat:.9f} "
-                       f"--lon {lon:.9f} --heading {v.heading_deg} "
-                       f"--signing-key-file /var/tmp/fleet-keys/{vid}.mavlink.key")
+            command = " ".join(_simulator(vid, f"udpout:127.0.0.1:{PORTS[vid]}"))
             lab.path(f"/etc/systemd/system/sim-{vid}.service").write_text(
                 _SIM_UNIT.format(vid=vid, command=command))
         sims = [f"sim-{v}.service" for v in VEHICLES]
